@@ -1,0 +1,51 @@
+"""squealjax: where does a disk brake start to squeal?
+
+Flutter-instability analysis of the minimal brake models of von Wagner,
+Hochlenert & Hagedorn (J. Sound Vib. 302, 2007) with float64 JAX kernels.
+
+    >>> import squealjax as sj
+    >>> float(sj.critical("vonwagner", "Omega", 1e-2, 1e4))  # rad/s  # doctest: +SKIP
+"""
+
+from squealjax import _precision  # noqa: F401  (first: float64 before any array exists)
+from squealjax.analysis import (
+    CriticalResult,
+    LeastStable,
+    Options,
+    Search,
+    Status,
+    critical,
+    critical_result,
+    eigenvalues,
+    is_stable,
+    least_stable,
+)
+from squealjax.errors import ParameterError, ResultFileError, SpecError, SquealjaxError, UnknownModelError
+from squealjax.models import Model, Parameter, matrix, model, models, register, unregister
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CriticalResult",
+    "LeastStable",
+    "Model",
+    "Options",
+    "Parameter",
+    "ParameterError",
+    "ResultFileError",
+    "Search",
+    "SpecError",
+    "SquealjaxError",
+    "Status",
+    "UnknownModelError",
+    "critical",
+    "critical_result",
+    "eigenvalues",
+    "is_stable",
+    "least_stable",
+    "matrix",
+    "model",
+    "models",
+    "register",
+    "unregister",
+]

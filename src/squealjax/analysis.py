@@ -1,0 +1,223 @@
+"""The public analysis API: eigenvalues, stability and critical parameters.
+
+Arguments are checked here, in Python, before anything is traced: unknown
+names, non-finite or non-physical values and shapes that do not broadcast
+raise :class:`~squealjax.errors.ParameterError` naming the value. The kernels
+then run jitted and vmapped in float64 over all points.
+
+The API's own arguments (``model``, ``over``, ``lo``, ``hi``) are
+positional-only, so every model parameter name (``m``, ``h``, ``lo``...) is
+free to be used as a keyword. Settings live on :class:`Options`; the
+module-level functions use the defaults.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from squealjax._precision import float64
+from squealjax.errors import ParameterError
+from squealjax.kernels import batching, pointwise
+from squealjax.kernels.critical import Search, Status, critical_point
+from squealjax.models import Model
+from squealjax.models import model as lookup_model
+
+#: Stability indicators by name: functions (model, params) -> scalar, > 0 iff unstable.
+INDICATORS = {"eigenvalues": pointwise.eigenvalue_indicator}
+
+
+@dataclass(frozen=True)
+class LeastStable:
+    """The least-stable eigenvalue at each point (arrays of the points' shape).
+
+    Attributes:
+        growth_rate: ``max Re(lambda)``, 1/s (> 0: unstable).
+        frequency: ``|Im(lambda)| / 2 pi`` of that eigenvalue, Hz.
+        damping_ratio: ``-Re(lambda) / |lambda|``, dimensionless.
+    """
+
+    growth_rate: np.ndarray
+    frequency: np.ndarray
+    damping_ratio: np.ndarray
+
+
+@dataclass(frozen=True)
+class CriticalResult:
+    """Critical-parameter search result (arrays of the points' shape).
+
+    Attributes:
+        value: float64 critical value (unit of ``over``): the smallest value
+            in ``[lo, hi]`` found unstable, to the search's relative
+            tolerance; ``lo`` where already unstable at ``lo``; NaN where
+            stable on the whole range.
+        status: int8 :class:`~squealjax.Status` codes.
+        changes: int32 number of stability changes along the scan (> 1 means
+            the point re-stabilises, and possibly loses stability again).
+        over, lo, hi: the searched parameter and range.
+    """
+
+    value: np.ndarray
+    status: np.ndarray
+    changes: np.ndarray
+    over: str
+    lo: float
+    hi: float
+
+
+def _model(model: str | Model) -> Model:
+    return lookup_model(model)
+
+
+@dataclass(frozen=True)
+class Options:
+    """Settings of the analysis functions, which are its methods.
+
+    Attributes:
+        search: scan and bisection settings of the critical-parameter search.
+        chunk_size: maximum number of points per compiled kernel call.
+        method: stability indicator: ``"eigenvalues"`` (reference, any number
+            of DOF) or ``"auto"`` (the fastest available for the model).
+    """
+
+    search: Search = field(default_factory=Search)
+    chunk_size: int = batching.DEFAULT_CHUNK_SIZE
+    method: str = "auto"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.chunk_size, int) and self.chunk_size >= 1):
+            raise ParameterError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
+        if self.method != "auto" and self.method not in INDICATORS:
+            raise ParameterError(
+                f"unknown method {self.method!r}; valid: 'auto', {', '.join(map(repr, INDICATORS))}"
+            )
+
+    def indicator(self, model: Model):
+        """The stability indicator this configuration uses for ``model``."""
+        if self.method == "auto":
+            return INDICATORS.get(f"fast-{model.ndof}dof", INDICATORS["eigenvalues"])
+        return INDICATORS[self.method]
+
+    # -- eigenvalues ------------------------------------------------------
+    def eigenvalues(self, model: str | Model, /, **params) -> np.ndarray:
+        """All eigenvalues of the state matrix.
+
+        Args:
+            model: a Model or registered name.
+            **params: parameter values (scalars or arrays that broadcast);
+                parameters not given take their defaults.
+
+        Returns:
+            complex128 array of shape ``broadcast(params) + (2n,)``, each row
+            sorted by decreasing real part (1/s).
+        """
+        mdl = _model(model)
+        values, shape = mdl.resolve(params)
+        with float64():
+            return batching.evaluate(pointwise.eigenvalues, (mdl,), values, shape, self.chunk_size)
+
+    def least_stable(self, model: str | Model, /, **params) -> LeastStable:
+        """Growth rate (1/s), frequency (Hz) and damping ratio of the least-stable eigenvalue."""
+        mdl = _model(model)
+        values, shape = mdl.resolve(params)
+        with float64():
+            g, f, z = batching.evaluate(pointwise.least_stable, (mdl,), values, shape, self.chunk_size)
+        return LeastStable(g, f, z)
+
+    def is_stable(self, model: str | Model, /, **params) -> np.ndarray:
+        """Bool array: True where the steady sliding state is (at least marginally) stable.
+
+        A point is unstable when ``max Re(lambda)`` exceeds the rounding
+        tolerance of :func:`squealjax.kernels.state.stability_tolerance`, so
+        undamped, marginally stable points count as stable.
+        """
+        mdl = _model(model)
+        values, shape = mdl.resolve(params)
+        with float64():
+            margin = batching.evaluate(self.indicator(mdl), (mdl,), values, shape, self.chunk_size)
+        return margin <= 0
+
+    # -- critical parameter -----------------------------------------------
+    def critical_result(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> CriticalResult:
+        """Smallest value of ``over`` in ``[lo, hi]`` at which each point is unstable.
+
+        Args:
+            model: a Model or registered name.
+            over: name of the parameter to search over (e.g. ``"Omega"``).
+            lo, hi: the search range, in the unit of ``over``, ``lo < hi``,
+                both within the parameter's physical bounds.
+            **params: the other parameters (scalars or arrays that broadcast);
+                ``over`` itself must not be among them.
+
+        Returns:
+            :class:`CriticalResult` with value, status and stability changes.
+        """
+        mdl = _model(model)
+        lo, hi = check_range(mdl, over, lo, hi)
+        if over in params:
+            raise ParameterError(
+                f"{over!r} is searched over (over={over!r}), so it cannot also be given as a parameter; remove it"
+            )
+        values, shape = mdl.resolve(params, exclude=(over,))
+        scan = self.search.scan(lo, hi)
+        static = (
+            mdl,
+            self.indicator(mdl),
+            over,
+            tuple(float(x) for x in scan),
+            self.search.is_log(lo, hi),
+            self.search.bisection_steps(lo, hi),
+        )
+        with float64():
+            value, status, changes = batching.evaluate(_critical_point, static, values, shape, self.chunk_size)
+        return CriticalResult(value, status, changes, over, lo, hi)
+
+    def critical(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> np.ndarray:
+        """float64 array of critical values: NaN where stable on ``[lo, hi]``,
+        ``lo`` where already unstable at ``lo``. See :meth:`critical_result`."""
+        return self.critical_result(model, over, lo, hi, **params).value
+
+
+def _critical_point(model, indicator, over, scan, log_spacing, steps, params):
+    import jax.numpy as jnp
+
+    return critical_point(model, indicator, over, jnp.asarray(scan), log_spacing, steps, params)
+
+
+def check_range(model: Model, over: str, lo: float, hi: float) -> tuple[float, float]:
+    """Validate a search range for parameter ``over``; returns it as floats."""
+    model.parameter(over)
+    try:
+        lo, hi = float(lo), float(hi)
+    except (TypeError, ValueError):
+        raise ParameterError(f"lo and hi must be numbers, got lo={lo!r}, hi={hi!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ParameterError(f"lo and hi must be finite, got lo={lo!r}, hi={hi!r}")
+    if not lo < hi:
+        raise ParameterError(f"lo must be less than hi, got lo={lo!r} >= hi={hi!r}")
+    model.check_value(over, np.asarray(lo), what=f"lo of the search over {over!r}")
+    model.check_value(over, np.asarray(hi), what=f"hi of the search over {over!r}")
+    return lo, hi
+
+
+DEFAULT_OPTIONS = Options()
+eigenvalues = DEFAULT_OPTIONS.eigenvalues
+least_stable = DEFAULT_OPTIONS.least_stable
+is_stable = DEFAULT_OPTIONS.is_stable
+critical = DEFAULT_OPTIONS.critical
+critical_result = DEFAULT_OPTIONS.critical_result
+
+__all__ = [
+    "CriticalResult",
+    "LeastStable",
+    "Options",
+    "Search",
+    "Status",
+    "critical",
+    "critical_result",
+    "eigenvalues",
+    "is_stable",
+    "least_stable",
+]

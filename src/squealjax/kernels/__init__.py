@@ -1,0 +1,1 @@
+"""Numerical kernels: pure array functions, jitted and vmapped; no I/O, no raising."""

@@ -1,0 +1,87 @@
+"""Run a per-point kernel over many points: vmap, jit, fixed-size padded chunks.
+
+Points are processed in chunks whose size is a power of two up to
+``chunk_size``, so a handful of compiled shapes serve every request; the last
+chunk is padded by repeating its final valid point (valid parameters, so no
+NaN or out-of-range value is ever traced) and the padding is dropped.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping
+
+import jax
+import numpy as np
+
+from squealjax._precision import float64
+
+#: Default number of points per compiled chunk: large enough to amortise the
+#: dispatch overhead, small enough that a chunk's intermediates stay in cache
+#: and in memory (a critical-speed chunk holds chunk_size x scan_points flags).
+DEFAULT_CHUNK_SIZE = 1 << 14
+
+
+@functools.lru_cache(maxsize=256)
+def compiled(point_fn: Callable, *static) -> Callable:
+    """``jit(vmap(point_fn(*static, params)))`` with varying params batched
+    along axis 0 and fixed params broadcast. ``static`` must be hashable."""
+
+    def per_point(varying, fixed):
+        return point_fn(*static, {**fixed, **varying})
+
+    return jax.jit(jax.vmap(per_point, in_axes=(0, None)))
+
+
+def padded_size(n: int, chunk_size: int) -> int:
+    """Compiled chunk length for ``n`` points: next power of two, at most ``chunk_size``."""
+    size = 1
+    while size < n and size < chunk_size:
+        size *= 2
+    return min(size, chunk_size) if n > 0 else 1
+
+
+def run_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mapping[str, np.ndarray], size: int):
+    """Evaluate compiled ``fn`` on 1-D ``varying`` arrays (at least one, all of
+    length n <= ``size``), padding to ``size``; returns numpy outputs of length n."""
+    n = len(next(iter(varying.values())))
+    pad = size - n
+    batch = {k: np.concatenate([v, np.repeat(v[-1:], pad)]) if pad else v for k, v in varying.items()}
+    with float64():
+        out = fn(batch, dict(fixed))
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
+
+
+def evaluate(
+    point_fn: Callable,
+    static: tuple,
+    params: Mapping[str, np.ndarray],
+    shape: tuple[int, ...],
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+):
+    """Evaluate ``point_fn(*static, point_params)`` at every point of ``shape``.
+
+    Args:
+        point_fn: per-point kernel; returns an array or a tuple of arrays.
+        static: hashable leading arguments (model, parameter name, ...).
+        params: float64 numpy arrays broadcastable to ``shape``.
+        shape: the broadcast shape of the points.
+        chunk_size: maximum points per compiled call.
+
+    Returns:
+        The kernel's outputs as numpy arrays of shape ``shape + per-point shape``.
+    """
+    fn = compiled(point_fn, *static)
+    total = int(np.prod(shape, dtype=np.int64))
+    fixed = {k: v for k, v in params.items() if v.ndim == 0}
+    varying_full = {k: np.broadcast_to(v, shape).reshape(-1) for k, v in params.items() if v.ndim > 0}
+    if not varying_full:  # a single point: vmap still needs one mapped axis
+        name = next(iter(fixed))
+        varying_full = {name: fixed.pop(name).reshape(1)}
+    size = padded_size(total, chunk_size)
+    pieces = []
+    for start in range(0, total, size):
+        chunk = {k: v[start : start + size] for k, v in varying_full.items()}
+        pieces.append(run_chunk(fn, chunk, fixed, size))
+    out = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *pieces)
+    return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), out)

@@ -1,0 +1,264 @@
+"""The Model type and the model registry.
+
+A model is data (named parameters with units, defaults and physical bounds)
+plus one pure function that builds its mass, damping and stiffness matrices
+``M, D, K`` of the linearised equations of motion ``M q'' + D q' + K q = 0``.
+Kernels only ever see ``Model.build``; adding a model never edits a kernel.
+"""
+
+from __future__ import annotations
+
+import keyword
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from squealjax.errors import ParameterError, UnknownModelError
+
+Matrices = tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One named model parameter.
+
+    Attributes:
+        name: the name used by the Python API, the CLI and sweep files.
+        unit: SI unit, written out ("kg m^2", "N s/m", "rad/s", "-" if none).
+        default: default value in ``unit``.
+        description: what the parameter is, in a few words.
+        lower, upper: physical bounds.
+        lower_open, upper_open: if True the bound itself is excluded
+            (``value > lower`` rather than ``value >= lower``).
+        default_rule: for a parameter whose default follows others (von
+            Wagner's ``Phi = 2*Theta``), that rule as text; ``default`` then
+            holds its value at the other defaults.
+    """
+
+    name: str
+    unit: str
+    default: float
+    description: str
+    lower: float = -math.inf
+    upper: float = math.inf
+    lower_open: bool = False
+    upper_open: bool = False
+    default_rule: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.name.isidentifier() or keyword.iskeyword(self.name) or self.name.startswith("_"):
+            raise ParameterError(
+                f"parameter name {self.name!r} must be a Python identifier that is not a "
+                "keyword and does not start with '_' (it is used as a keyword argument)"
+            )
+        if not self.contains(np.asarray(self.default)).all():
+            raise ParameterError(
+                f"default {self.default!r} of parameter {self.name!r} is outside its bounds {self.bounds_text()}"
+            )
+
+    def contains(self, value: np.ndarray) -> np.ndarray:
+        """Elementwise: is ``value`` within the physical bounds?"""
+        lower_ok = value > self.lower if self.lower_open else value >= self.lower
+        upper_ok = value < self.upper if self.upper_open else value <= self.upper
+        return lower_ok & upper_ok
+
+    def bounds_text(self) -> str:
+        lo = "(" if self.lower_open else "["
+        hi = ")" if self.upper_open else "]"
+        return f"{lo}{self.lower:g}, {self.upper:g}{hi}"
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """A linear minimal model ``M q'' + D q' + K q = 0`` of ``ndof`` degrees of freedom.
+
+    Attributes:
+        name: registry name (``squealjax.model(name)``).
+        title: one line saying what it is.
+        reference: where its equations come from.
+        ndof: number of degrees of freedom ``n``; the state matrix is 2n x 2n.
+        parameters: the named parameters, in a fixed order.
+        matrices: pure JAX function of a mapping ``{name: array}`` holding
+            every parameter, returning ``(M, D, K)``, each of shape
+            ``broadcast(params) + (n, n)``. It is called inside ``jit`` and
+            ``vmap`` (then with scalar parameters) and must not branch on
+            values in Python.
+        dependent_defaults: for parameters whose default follows others,
+            ``{name: function(params) -> array}``; applied when the caller does
+            not give that parameter, after any swept parameter is substituted.
+        notes: documentation shown by ``squealjax models``.
+
+    Models compare and hash by identity, so a Model can be a static argument
+    of ``jax.jit``.
+    """
+
+    name: str
+    title: str
+    reference: str
+    ndof: int
+    parameters: tuple[Parameter, ...]
+    matrices: Callable[[Mapping[str, jnp.ndarray]], Matrices]
+    dependent_defaults: Mapping[str, Callable[[Mapping[str, jnp.ndarray]], jnp.ndarray]] = field(
+        default_factory=dict
+    )
+    notes: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.ndof, int) or self.ndof < 1:
+            raise ParameterError(f"model {self.name!r}: ndof must be a positive integer, got {self.ndof!r}")
+        names = [p.name for p in self.parameters]
+        if len(set(names)) != len(names):
+            raise ParameterError(f"model {self.name!r}: duplicate parameter names in {names}")
+        unknown = set(self.dependent_defaults) - set(names)
+        if unknown:
+            raise ParameterError(f"model {self.name!r}: dependent defaults for unknown parameters {sorted(unknown)}")
+
+    # -- parameters -------------------------------------------------------
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def defaults(self) -> dict[str, float]:
+        """``{name: default value}`` as floats, dependent defaults included."""
+        return {p.name: float(p.default) for p in self.parameters}
+
+    def parameter(self, name: str) -> Parameter:
+        """The parameter called ``name``; a clear error lists the valid names."""
+        for p in self.parameters:
+            if p.name == name:
+                return p
+        raise ParameterError(
+            f"model {self.name!r} has no parameter {name!r}; valid names: {', '.join(self.parameter_names)}"
+        )
+
+    def check_value(self, name: str, value: np.ndarray, what: str | None = None) -> None:
+        """Raise ParameterError if any element of ``value`` is non-finite or out of bounds."""
+        p = self.parameter(name)
+        label = what or f"parameter {name!r} of model {self.name!r}"
+        if not np.all(np.isfinite(value)):
+            bad = value[~np.isfinite(value)].flat[0] if value.ndim else value
+            raise ParameterError(f"{label} must be finite, got {bad!r}")
+        inside = p.contains(value)
+        if not np.all(inside):
+            bad = value[~inside].flat[0] if value.ndim else value
+            raise ParameterError(
+                f"{label} = {float(bad)!r} {p.unit} is outside its physical range {p.bounds_text()}"
+            )
+
+    def resolve(
+        self, params: Mapping[str, object], *, exclude: Iterable[str] = ()
+    ) -> tuple[dict[str, np.ndarray], tuple[int, ...]]:
+        """Check user parameter values and fill in defaults.
+
+        Args:
+            params: ``{name: scalar or array}`` as given by the caller.
+            exclude: names the caller will supply later (a swept parameter);
+                they are neither required nor filled.
+
+        Returns:
+            ``(values, shape)``: float64 numpy arrays for every parameter
+            except ``exclude`` and dependent defaults the caller did not give
+            (those are computed in the kernel), and the broadcast shape of the
+            given values.
+        """
+        exclude = set(exclude)
+        values: dict[str, np.ndarray] = {}
+        for name, raw in params.items():
+            self.parameter(name)  # unknown name -> error listing valid names
+            try:
+                arr = np.asarray(raw, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ParameterError(
+                    f"parameter {name!r} of model {self.name!r} must be a number or an array of numbers, got {raw!r}"
+                ) from exc
+            self.check_value(name, arr)
+            values[name] = arr
+        try:
+            shape = np.broadcast_shapes(*(v.shape for v in values.values())) if values else ()
+        except ValueError as exc:
+            shapes = ", ".join(f"{n}: {v.shape}" for n, v in values.items() if v.ndim)
+            raise ParameterError(
+                f"parameter arrays of model {self.name!r} do not broadcast together ({shapes}); "
+                "give arrays of equal shape, or shapes numpy can broadcast (e.g. (n, 1) with (1, m))"
+            ) from exc
+        for p in self.parameters:
+            if p.name in values or p.name in exclude or p.name in self.dependent_defaults:
+                continue
+            values[p.name] = np.asarray(p.default, dtype=np.float64)
+        for name in exclude:
+            values.pop(name, None)
+        return values, tuple(shape)
+
+    # -- matrices ---------------------------------------------------------
+    def complete(self, params: Mapping[str, jnp.ndarray]) -> dict[str, jnp.ndarray]:
+        """Add the dependent defaults that ``params`` lacks (pure, traceable)."""
+        full = dict(params)
+        for name, rule in self.dependent_defaults.items():
+            if name not in full:
+                full[name] = rule(full)
+        missing = set(self.parameter_names) - set(full)
+        if missing:
+            raise ParameterError(f"model {self.name!r}: no value for parameters {sorted(missing)}")
+        return full
+
+    def build(self, params: Mapping[str, jnp.ndarray]) -> Matrices:
+        """``(M, D, K)`` for complete-or-completable ``params`` (pure, traceable)."""
+        return self.matrices(self.complete(params))
+
+    def __repr__(self) -> str:
+        return f"Model({self.name!r}, ndof={self.ndof}, parameters={list(self.parameter_names)})"
+
+
+def matrix(rows: list[list[object]]) -> jnp.ndarray:
+    """Stack nested lists of scalars/arrays into shape ``broadcast(entries) + (n, m)``.
+
+    Entries may be Python numbers (e.g. ``0``) or arrays; all are broadcast
+    together, so a model written with scalars works on arrays too.
+    """
+    flat = [jnp.asarray(e, dtype=jnp.float64) for row in rows for e in row]
+    flat = jnp.broadcast_arrays(*flat)
+    ncols = len(rows[0])
+    stacked = [jnp.stack(flat[i * ncols : (i + 1) * ncols], axis=-1) for i in range(len(rows))]
+    return jnp.stack(stacked, axis=-2)
+
+
+_REGISTRY: dict[str, Model] = {}
+
+
+def register(model: Model, *, replace: bool = False) -> Model:
+    """Add ``model`` to the registry so ``squealjax.model(model.name)``, the CLI
+    and sweep files find it. Returns the model (usable as a decorator result)."""
+    if not isinstance(model, Model):
+        raise TypeError(f"register() takes a squealjax Model, got {type(model).__name__}")
+    if model.name in _REGISTRY and not replace:
+        raise ParameterError(
+            f"a model named {model.name!r} is already registered; pass replace=True to replace it"
+        )
+    _REGISTRY[model.name] = model
+    return model
+
+
+def unregister(name: str) -> None:
+    """Remove a model from the registry (mainly for tests)."""
+    _REGISTRY.pop(name, None)
+
+
+def model(name: str | Model) -> Model:
+    """The registered model called ``name`` (a Model is returned as is)."""
+    if isinstance(name, Model):
+        return name
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise UnknownModelError(
+            f"unknown model {name!r}; valid models: {', '.join(sorted(_REGISTRY))}"
+        ) from None
+
+
+def models() -> tuple[Model, ...]:
+    """All registered models, sorted by name."""
+    return tuple(_REGISTRY[n] for n in sorted(_REGISTRY))
