@@ -8,15 +8,21 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-#: Multiple of ``eps * ||A||`` below which a positive ``max Re(lambda)`` is
-#: taken as rounding noise of a marginally stable (undamped) system.
+#: Multiple of the rounding level below which a positive ``Re(lambda)`` is taken
+#: as rounding noise of a marginally stable (undamped) system.
 #: Backward-stable eigensolvers (LAPACK ``geev``) return eigenvalues of
-#: ``A + E`` with ``||E|| ~ p(n) eps ||A||``; for well-separated eigenvalues of an
-#: undamped system the spurious real parts are of that size (measured: below
-#: ``4 eps ||A||`` on 10^5 random Hoffmann points). 1000 leaves a wide margin
-#: there, yet for von Wagner's model (``||A|| ~ 1e8``) the tolerance is
-#: ``~3e-5 1/s``, which moves the damped flutter boundary by ~1e-11 relative
-#: (tests pin both).
+#: ``B + E`` with ``||E|| ~ p(n) eps ||B||``, ``B`` the balanced state matrix
+#: (:func:`_balanced`), so eigenvalue ``i`` is off by about ``kappa_i eps ||B||``
+#: (``kappa_i`` its condition number). The tolerance on ``Re(lambda_i)`` is
+#: ``1000 kappa_i eps ||B||`` (:func:`stability_margin`). Measured: spurious
+#: real parts of undamped Hoffmann points below 3 eps ||B|| up to 0.98 mu_crit,
+#: and the tolerance keeps Hoffmann's critical mu within 1e-10 of its closed
+#: form; for von Wagner's model (``||B|| ~ 1.1e4`` while ``||A||_inf ~ 1.2e8``,
+#: ``kappa ~ 1``) it is ``~2.4e-9 1/s`` and moves the damped flutter boundary by
+#: ~3e-9 relative (tests pin both). The unbalanced ``1000 eps ||A||_inf`` would
+#: be ~2.6e-5 1/s there and move the critical speed by ~3e-5 relative; without
+#: ``kappa_i`` the balanced tolerance would misplace Hoffmann's coalescence by
+#: ~2e-7 relative.
 STABILITY_TOLERANCE_FACTOR = 1000.0
 
 _EPS = float(jnp.finfo(jnp.float64).eps)
@@ -52,14 +58,33 @@ def eigenvalues(A: jnp.ndarray) -> jnp.ndarray:
     return jnp.take_along_axis(lam, order, axis=-1)
 
 
-def stability_tolerance(A: jnp.ndarray) -> jnp.ndarray:
-    """Absolute tolerance on ``max Re(lambda)`` (1/s), shape ``A.shape[:-2]``.
+def _balanced(A: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """``(B, ||B||_inf)`` with ``B = S^-1 A S``, ``S = diag(I, s I)``,
+    ``s = sqrt(||A21||_inf / ||A12||_inf)``: the state matrix with its two
+    off-diagonal blocks balanced (same eigenvalues; for a state matrix
+    ``A12 = I``, ``A21 = -M^-1 K``, so ``s`` is about the highest natural frequency)."""
+    n = A.shape[-1] // 2
+    n12 = jnp.max(jnp.sum(jnp.abs(A[..., :n, n:]), axis=-1), axis=-1)
+    n21 = jnp.max(jnp.sum(jnp.abs(A[..., n:, :n]), axis=-1), axis=-1)
+    ok = (n12 > 0) & (n21 > 0)
+    s = jnp.where(ok, jnp.sqrt(jnp.where(ok, n21, 1.0) / jnp.where(ok, n12, 1.0)), 1.0)[..., None, None]
+    top = jnp.concatenate([A[..., :n, :n], A[..., :n, n:] * s], axis=-1)
+    bottom = jnp.concatenate([A[..., n:, :n] / s, A[..., n:, n:]], axis=-1)
+    B = jnp.concatenate([top, bottom], axis=-2)
+    return B, jnp.max(jnp.sum(jnp.abs(B), axis=-1), axis=-1)
 
-    ``STABILITY_TOLERANCE_FACTOR * eps * ||A||_inf``: the rounding level of a
-    backward-stable eigensolver. See :data:`STABILITY_TOLERANCE_FACTOR`.
+
+def stability_tolerance(A: jnp.ndarray) -> jnp.ndarray:
+    """Base absolute tolerance on ``Re(lambda)`` (1/s) for a state matrix ``A``
+    (shape ``(..., 2n, 2n)``); result of shape ``A.shape[:-2]``.
+
+    ``STABILITY_TOLERANCE_FACTOR * eps * ||B||_inf``, ``B`` the balanced state
+    matrix (see :func:`_balanced`): the rounding level of a backward-stable
+    eigensolver for a well-conditioned eigenvalue. :func:`stability_margin`
+    multiplies it by each eigenvalue's condition number. See
+    :data:`STABILITY_TOLERANCE_FACTOR`.
     """
-    norm = jnp.max(jnp.sum(jnp.abs(A), axis=-1), axis=-1)
-    return STABILITY_TOLERANCE_FACTOR * _EPS * norm
+    return STABILITY_TOLERANCE_FACTOR * _EPS * _balanced(A)[1]
 
 
 def least_stable(lam: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
@@ -86,6 +111,28 @@ def least_stable(lam: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarra
 
 
 def stability_margin(A: jnp.ndarray) -> jnp.ndarray:
-    """``max Re(lambda) - tolerance``: positive exactly where ``A`` is classified unstable."""
-    growth, _, _ = least_stable(jnp.linalg.eigvals(A))
-    return growth - stability_tolerance(A)
+    """``max_i (Re(lambda_i) - tol_i)``: positive exactly where ``A`` is classified unstable.
+
+    ``tol_i = stability_tolerance(A) * kappa_i``, capped at
+    ``stability_tolerance(A) / sqrt(eps)``, where ``kappa_i = ||y_i|| ||x_i|| /
+    |y_i^H x_i|`` is the condition number of eigenvalue ``i`` of the balanced
+    state matrix (``x_i``, ``y_i`` its right and left eigenvectors): the
+    first-order bound on that eigenvalue's rounding error. Near a coalescence
+    of an undamped system (Hoffmann's flutter boundary) ``kappa_i`` grows like
+    ``1/sqrt(distance)`` exactly as the spurious real parts do, so marginally
+    stable points stay stable up to the boundary; for well-separated
+    eigenvalues ``kappa_i ~ 1`` and the tolerance stays at the rounding level.
+    The cap is the rounding level of a double (defective) eigenvalue, so any
+    growth rate above it is always reported.
+    """
+    import jax
+
+    B, norm = _balanced(A)
+    lam, left, right = jax.lax.linalg.eig(B, compute_left_eigenvectors=True, compute_right_eigenvectors=True)
+    overlap = jnp.abs(jnp.sum(jnp.conj(left) * right, axis=-2))
+    lengths = jnp.linalg.norm(left, axis=-2) * jnp.linalg.norm(right, axis=-2)
+    base = (STABILITY_TOLERANCE_FACTOR * _EPS * norm)[..., None]
+    cap = base / jnp.sqrt(_EPS)
+    tol = jnp.minimum(base * lengths / jnp.where(overlap > 0, overlap, 1.0), cap)
+    tol = jnp.where(overlap > 0, tol, cap)
+    return jnp.max(lam.real - tol, axis=-1)

@@ -66,8 +66,8 @@ class Parameter:
         return lower_ok & upper_ok
 
     def bounds_text(self) -> str:
-        lo = "(" if self.lower_open else "["
-        hi = ")" if self.upper_open else "]"
+        lo = "(" if self.lower_open or math.isinf(self.lower) else "["
+        hi = ")" if self.upper_open or math.isinf(self.upper) else "]"
         return f"{lo}{self.lower:g}, {self.upper:g}{hi}"
 
 

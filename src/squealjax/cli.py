@@ -1,0 +1,359 @@
+"""The ``squealjax`` command line. Each command parses its options, calls the
+public API and prints; no numerics live here. Errors are printed once, in one
+line that says what to fix, with exit status 1."""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from squealjax.errors import SquealjaxError
+
+app = typer.Typer(
+    name="squealjax",
+    help="Where does a disk brake start to squeal? Flutter-instability analysis of minimal brake models.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(1)
+
+
+def command(*args, **kwargs):
+    """``app.command`` that turns squealjax errors into a one-line message and exit 1."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def run(*a, **k):
+            try:
+                return fn(*a, **k)
+            except SquealjaxError as exc:
+                _fail(str(exc))
+
+        return app.command(*args, **kwargs)(run)
+
+    return wrap
+
+
+SetOption = Annotated[
+    Optional[list[str]],
+    typer.Option("--set", "-s", help="Parameter value NAME=VALUE (SI units, see `squealjax models`); repeatable."),
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")]
+
+
+def parse_assignments(assignments: list[str] | None) -> dict[str, float]:
+    """``["k=6e6", "mu=0.5"]`` -> ``{"k": 6e6, "mu": 0.5}``; bad items raise ParameterError."""
+    from squealjax.errors import ParameterError
+
+    values: dict[str, float] = {}
+    for item in assignments or []:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ParameterError(f"--set expects NAME=VALUE, got {item!r}")
+        try:
+            value = float(text)
+        except ValueError:
+            raise ParameterError(f"--set {name}: {text!r} is not a number") from None
+        if name in values:
+            raise ParameterError(f"--set {name} is given twice")
+        values[name] = value
+    return values
+
+
+def _complex_pairs(lam) -> list[list[float]]:
+    return [[float(z.real), float(z.imag)] for z in lam]
+
+
+@command("models")
+def models_command(
+    name: Annotated[Optional[str], typer.Argument(help="Show only this model.")] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """List the registered models and their parameters (name, unit, default, bounds)."""
+    import squealjax as sj
+
+    chosen = [sj.model(name)] if name else list(sj.models())
+    if as_json:
+        typer.echo(json.dumps({
+            m.name: {
+                "title": m.title, "reference": m.reference, "ndof": m.ndof, "notes": m.notes,
+                "parameters": [
+                    {"name": p.name, "unit": p.unit, "default": p.default, "description": p.description,
+                     "bounds": p.bounds_text(), "default_rule": p.default_rule}
+                    for p in m.parameters
+                ],
+            }
+            for m in chosen
+        }, indent=2))
+        return
+    for m in chosen:
+        typer.echo(f"{m.name}  ({m.ndof} DOF)  {m.title}")
+        typer.echo(f"  source: {m.reference}")
+        for p in m.parameters:
+            default = f"{p.default:g}" + (f" (= {p.default_rule})" if p.default_rule else "")
+            typer.echo(f"  {p.name:<8} {default:<18} {p.unit:<10} {p.bounds_text():<14} {p.description}")
+        if m.notes:
+            typer.echo(f"  note: {m.notes}")
+        typer.echo("")
+
+
+@command("eig")
+def eig_command(
+    model: Annotated[str, typer.Argument(help="Model name (see `squealjax models`).")],
+    set_: SetOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Eigenvalues of the state matrix at one operating point, least stable first.
+
+    Prints each eigenvalue (1/s) with its frequency (Hz) and damping ratio, and
+    whether the steady sliding state is stable.
+    """
+    import squealjax as sj
+
+    params = parse_assignments(set_)
+    lam = sj.eigenvalues(model, **params)
+    stable = bool(sj.is_stable(model, **params))
+    if as_json:
+        typer.echo(json.dumps({"model": model, "params": params, "eigenvalues": _complex_pairs(lam), "stable": stable}))
+        return
+    typer.echo(f"{'Re (1/s)':>16} {'Im (1/s)':>16} {'f (Hz)':>12} {'zeta':>12}")
+    for z in lam:
+        zeta = -z.real / abs(z) if abs(z) > 0 else math.nan
+        typer.echo(f"{z.real:16.9g} {z.imag:16.9g} {abs(z.imag) / (2 * math.pi):12.6g} {zeta:12.4g}")
+    typer.echo("stable" if stable else "UNSTABLE (squeal)")
+
+
+@command("critical")
+def critical_command(
+    model: Annotated[str, typer.Argument(help="Model name (see `squealjax models`).")],
+    over: Annotated[str, typer.Option("--over", help="Parameter to search over, e.g. Omega.")],
+    lo: Annotated[float, typer.Option("--lo", help="Lower end of the search range (unit of --over).")],
+    hi: Annotated[float, typer.Option("--hi", help="Upper end of the search range (unit of --over).")],
+    set_: SetOption = None,
+    scan_points: Annotated[int, typer.Option(help="Scan values in [lo, hi] before bisection.")] = 128,
+    rtol: Annotated[float, typer.Option(help="Relative tolerance of the bisection.")] = 1e-12,
+    as_json: JsonOption = False,
+) -> None:
+    """Smallest value of --over in [--lo, --hi] at which the model is unstable.
+
+    Status: 'crossing' (found), 'unstable_at_lo' (critical = lo) or 'stable'
+    (no instability on the range; critical is null in --json).
+    """
+    import squealjax as sj
+
+    params = parse_assignments(set_)
+    opts = sj.Options(search=sj.Search(scan_points=scan_points, rtol=rtol))
+    res = opts.critical_result(model, over, lo, hi, **params)
+    status = sj.Status(int(res.status)).name.lower()
+    value = float(res.value)
+    unit = sj.model(model).parameter(over).unit
+    if as_json:
+        typer.echo(json.dumps({
+            "model": model, "over": over, "lo": lo, "hi": hi, "params": params,
+            "critical": None if math.isnan(value) else value, "status": status,
+            "stability_changes": int(res.changes), "unit": unit,
+        }))
+        return
+    if status == "stable":
+        typer.echo(f"stable for {over} in [{lo:g}, {hi:g}] {unit}")
+    elif status == "unstable_at_lo":
+        typer.echo(f"already unstable at {over} = lo = {lo:g} {unit}")
+    else:
+        typer.echo(f"{over}_crit = {value:.12g} {unit}")
+    if int(res.changes) > 1:
+        typer.echo(f"note: stability changes {int(res.changes)} times on the scan (re-stabilises)")
+
+
+
+# -- sweeps -----------------------------------------------------------------
+SpecArg = Annotated[Path, typer.Argument(help="Sweep file (TOML), e.g. sweeps/fig10_pad_stiffness.toml.")]
+QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
+
+
+class _ProgressBar:
+    """A rich progress bar (points, points/s, ETA); silent when stderr is not a terminal."""
+
+    def __init__(self, total: int, label: str, quiet: bool):
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        console = Console(stderr=True)
+        self._bar = Progress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("points  {task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+            console=console, disable=quiet or not console.is_terminal, transient=False,
+        )
+        self._task = self._bar.add_task(label, total=total, rate="")
+        self._start = None
+
+    def __enter__(self):
+        import time
+
+        self._bar.__enter__()
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self._bar.__exit__(*exc)
+
+    def __call__(self, p) -> None:
+        import time
+
+        elapsed = max(time.perf_counter() - self._start, 1e-9)
+        self._bar.update(self._task, completed=p.points_done, rate=f"{p.points_done / elapsed:,.0f}/s")
+
+
+def _run_one(spec, out: Path, *, resume: bool, force: bool, quiet: bool) -> None:
+    from squealjax.sweep.run import run_sweep
+
+    with _ProgressBar(spec.size, out.name, quiet) as bar:
+        run_sweep(spec, out, resume=resume, force=force, progress=bar)
+
+
+@command("sweep")
+def sweep_command(
+    spec_path: SpecArg,
+    output: Annotated[Path, typer.Option("--output", "-o", help="Result file (HDF5) to write.")],
+    resume: Annotated[bool, typer.Option("--resume", help="Finish a partly written file of the same spec.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing output file.")] = False,
+    quiet: QuietOption = False,
+) -> None:
+    """Evaluate a sweep file chunk by chunk and stream the maps to HDF5.
+
+    Each chunk is written and flushed as soon as it is computed, so an
+    interrupted sweep (Ctrl-C, kill -9) leaves a readable file; rerun the same
+    command with --resume to finish it. An existing output is never
+    overwritten unless --force is given.
+    """
+    from squealjax.sweep.run import SweepInterrupted
+    from squealjax.sweep.spec import load_spec
+
+    spec = load_spec(spec_path)
+    try:
+        _run_one(spec, output, resume=resume, force=force, quiet=quiet)
+    except SweepInterrupted as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(130) from None
+    typer.echo(f"wrote {output} ({spec.size} points)")
+
+
+@command("plan")
+def plan_command(
+    spec_path: SpecArg,
+    calibrate: Annotated[bool, typer.Option(help="Time one chunk to estimate the run time.")] = True,
+    as_json: JsonOption = False,
+) -> None:
+    """Size a sweep without running it: points, chunks, file size and time.
+
+    The time estimate comes from computing one chunk (twice: compile, then
+    steady state); nothing is written.
+    """
+    from squealjax.sweep.run import describe_seconds, plan
+    from squealjax.sweep.spec import load_spec
+
+    spec = load_spec(spec_path)
+    p = plan(spec, calibrate=calibrate)
+    if as_json:
+        typer.echo(json.dumps({"spec": str(spec_path), "shape": list(spec.shape), **p.as_dict()}))
+        return
+    shape = " x ".join(f"{a.name}[{len(a.values)}]" for a in spec.axes)
+    typer.echo(f"sweep      {spec_path}  (model {spec.model})")
+    typer.echo(f"grid       {shape} = {p.points:,} points")
+    typer.echo(f"chunks     {p.chunks:,} of {p.chunk_size:,} points")
+    typer.echo(f"outputs    {', '.join(spec.outputs)}")
+    typer.echo(f"file size  {p.bytes_uncompressed / 1e6:,.1f} MB uncompressed (gzip makes smooth maps smaller)")
+    if p.seconds_per_point is not None:
+        typer.echo(f"compile    {describe_seconds(p.compile_seconds)} (once per run)")
+        typer.echo(f"time       {describe_seconds(p.estimated_seconds)} ({1 / p.seconds_per_point:,.0f} points/s on this machine)")
+
+
+@command("info")
+def info_command(
+    path: Annotated[Path, typer.Argument(help="Result file (HDF5).")],
+    as_json: JsonOption = False,
+) -> None:
+    """Summarise a result file: model, axes, outputs, completion, headline numbers."""
+    import numpy as np
+
+    from squealjax.io.hdf5 import load
+
+    r = load(path)
+    summary = {
+        "path": str(path), "model": r.model, "title": r.attrs.get("title", ""), "complete": r.complete,
+        "points_done": int(r.done.sum()), "points": int(r.done.size),
+        "axes": {n: {"num": len(v), "min": float(v.min()), "max": float(v.max()), "units": r.units.get(n, "")}
+                 for n, v in r.axes.items()},
+        "outputs": {}, "params": r.attrs.get("params", {}),
+    }
+    for name, values in r.maps.items():
+        finite = np.isfinite(values.real) if np.iscomplexobj(values) else np.isfinite(values)
+        entry = {"units": r.units.get(name, ""), "shape": list(values.shape)}
+        if name not in ("status", "changes", "stable", "eigenvalues") and finite.any():
+            entry.update(min=float(np.nanmin(values)), max=float(np.nanmax(values)))
+        if name == "status":
+            entry.update({s: int(np.sum(values == code)) for s, code in
+                          (("crossing", 0), ("unstable_at_lo", 1), ("stable", 2), ("not_computed", -1))})
+        summary["outputs"][name] = entry
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2, default=str))
+        return
+    typer.echo(f"{path}: model {r.model}; {summary['title']}")
+    typer.echo(f"  {'complete' if r.complete else 'PARTIAL'}: {summary['points_done']:,} of {summary['points']:,} points done")
+    for n, a in summary["axes"].items():
+        typer.echo(f"  axis   {n:<10} {a['num']:>6} values in [{a['min']:.4g}, {a['max']:.4g}] {a['units']}")
+    for n, e in summary["outputs"].items():
+        rng = f" in [{e['min']:.6g}, {e['max']:.6g}]" if "min" in e else ""
+        counts = "".join(f" {k}={e[k]}" for k in ("crossing", "unstable_at_lo", "stable", "not_computed") if k in e)
+        typer.echo(f"  output {n:<14}{rng} {e['units']}{counts}")
+    for n in r.derived:
+        typer.echo(f"  derived {n}")
+
+
+@command("plot")
+def plot_command(
+    path: Annotated[Path, typer.Argument(help="Result file (HDF5).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Figure file (.png, .pdf, .svg).")],
+) -> None:
+    """Draw the figure that fits the file: root locus, curve, or coloured map."""
+    from squealjax.io.hdf5 import load
+    from squealjax.plot import plot_result
+
+    plot_result(load(path), output)
+    typer.echo(f"wrote {output}")
+
+
+@command("reproduce")
+def reproduce_command(
+    out: Annotated[Path, typer.Option("--out", help="Directory for the HDF5 files and PNG figures.")] = Path("out"),
+    sweeps: Annotated[Optional[Path], typer.Option(help="Directory of the paper's sweep files.")] = None,
+    skip_maps: Annotated[bool, typer.Option("--skip-maps", help="Skip the 10^6-point 2-D maps.")] = False,
+    force: Annotated[bool, typer.Option("--force/--no-force", help="Recompute files that already exist.")] = True,
+    quiet: QuietOption = False,
+) -> None:
+    """The main job: run the paper's sweeps (Figs. 9-12 and two 2-D maps),
+    write their HDF5 files and figures into --out, and print the headline numbers."""
+    from squealjax.reproduce import reproduce
+
+    reproduce(out, sweeps_dir=sweeps, skip_maps=skip_maps, force=force,
+              runner=lambda spec, path: _run_one(spec, path, resume=False, force=force, quiet=quiet),
+              echo=typer.echo)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,383 @@
+"""HDF5 stability maps: a crash-safe streaming writer and a reader.
+
+Layout of a result file (documented for users in docs/file-format.md):
+
+    /<output>            one dataset per output, shaped like the grid
+                         (eigenvalues: eigenvalues_re, eigenvalues_im with a
+                         trailing 'mode' dimension); attrs: units, long_name
+    /axes/<name>         1-D axis values in grid order, HDF5 dimension scales
+                         attached to every map; also hard-linked at the root
+                         (the same dataset) so netCDF readers such as xarray's
+                         h5netcdf engine find the dimensions
+    /derived/<name>      grid-shaped values of each derived parameter
+    /_progress/chunk_start, chunk_stop   (n_chunks, ndim) hyperslab bounds
+    /_progress/chunk_done                (n_chunks,) int8, 1 once written
+    root attributes      model, spec (TOML text), spec_digest, params (JSON),
+                         units (JSON), tolerances, versions, complete, ...
+
+Why it survives ``kill -9``: every dataset is created, at full size with a
+fill value, before the first chunk is computed; a chunk's data is written and
+flushed *before* its ``chunk_done`` flag is set and flushed again. A killed
+writer therefore leaves a file that opens (measured here: without per-chunk
+flushes it never did) and whose done flags never claim unwritten data.
+Resume rewrites every chunk not marked done. SWMR was not used: a killed SWMR
+writer leaves consistency flags that block reopening for append.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from squealjax.errors import ResultFileError
+
+FORMAT_NAME = "squealjax-map"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A grid-shaped dataset to create: dtype, fill value, trailing shape, metadata."""
+
+    name: str
+    dtype: str
+    fill: float | int
+    units: str = ""
+    long_name: str = ""
+    trailing: tuple[int, ...] = ()
+    group: str = ""  # "" for the root, "derived" for derived parameters
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Everything needed to create a result file before any chunk is computed.
+
+    Attributes:
+        axes: ``[(name, values, units)]`` outer axis first.
+        datasets: the grid-shaped datasets (outputs and derived parameters).
+        chunks: ``(start, stop)`` index arrays, shape ``(n_chunks, ndim)`` each:
+            the hyperslab of each computation chunk.
+        attrs: root attributes (JSON-serialisable values or strings).
+        digest: identifies the sweep; resume refuses a different one.
+        trailing_axes: ``[(name, values)]`` for trailing dimensions (e.g. mode).
+    """
+
+    axes: Sequence[tuple[str, np.ndarray, str]]
+    datasets: Sequence[Dataset]
+    chunk_start: np.ndarray
+    chunk_stop: np.ndarray
+    attrs: Mapping[str, object]
+    digest: str
+    trailing_axes: Sequence[tuple[str, np.ndarray]] = field(default_factory=tuple)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(len(v) for _, v, _ in self.axes)
+
+
+def _storage_chunks(shape: tuple[int, ...], trailing: tuple[int, ...], itemsize: int) -> tuple[int, ...]:
+    # ~256 KiB storage chunks, trailing dimensions kept whole, inner axes first.
+    target = max(1, (256 * 1024) // (itemsize * int(np.prod(trailing, dtype=np.int64) or 1)))
+    chunks = []
+    remaining = target
+    for n in reversed(shape):
+        c = max(1, min(n, remaining))
+        chunks.append(c)
+        remaining = max(1, remaining // c)
+    return tuple(reversed(chunks)) + trailing
+
+
+def _open(path: Path, mode: str) -> h5py.File:
+    try:
+        return h5py.File(path, mode)
+    except BlockingIOError as exc:
+        raise ResultFileError(
+            f"{path} is open for writing by another process (another sweep?); wait for it or write elsewhere"
+        ) from exc
+    except OSError as exc:
+        text = str(exc)
+        if "lock" in text.lower():
+            raise ResultFileError(
+                f"{path} is locked by another process (another sweep is writing it?); wait for it or write elsewhere"
+            ) from exc
+        raise ResultFileError(f"cannot open {path} (mode {mode!r}): {text}") from exc
+
+
+class ResultWriter:
+    """Streams chunks into a result file. Use :meth:`create` or :meth:`resume`."""
+
+    def __init__(self, path: Path, file: h5py.File):
+        self.path = path
+        self._file = file
+        self.chunk_done = file["_progress/chunk_done"][...].astype(bool)
+        start = file["_progress/chunk_start"][...]
+        stop = file["_progress/chunk_stop"][...]
+        self._slices = [tuple(slice(int(a), int(b)) for a, b in zip(s, e)) for s, e in zip(start, stop)]
+
+    # -- opening ----------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | os.PathLike, layout: Layout, *, force: bool = False) -> ResultWriter:
+        """Create ``path`` with every dataset at full size. An existing file is
+        refused unless ``force`` (then it is replaced)."""
+        path = Path(path)
+        if path.exists() and not force:
+            raise ResultFileError(
+                f"{path} already exists; pass --resume to finish it, --force to replace it, or choose another -o"
+            )
+        if not path.parent.exists():
+            raise ResultFileError(f"directory {path.parent} does not exist; create it or choose another -o")
+        if path.exists():
+            # Replacing a file another writer holds would corrupt its sweep: probe the lock first.
+            _open(path, "r+").close()
+        f = _open(path, "w")
+        try:
+            cls._write_layout(f, layout)
+            f.flush()
+        except OSError as exc:
+            f.close()
+            raise ResultFileError(f"cannot write {path}: {exc} (disk full or not writable?)") from exc
+        except BaseException:
+            f.close()
+            raise
+        return cls(path, f)
+
+    @staticmethod
+    def _write_layout(f: h5py.File, layout: Layout) -> None:
+        shape = layout.shape
+        f.attrs["format"] = FORMAT_NAME
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["spec_digest"] = layout.digest
+        f.attrs["complete"] = False
+        f.attrs["axis_order"] = json.dumps([name for name, _, _ in layout.axes])
+        for key, value in layout.attrs.items():
+            f.attrs[key] = value if isinstance(value, (str, int, float, bool, np.ndarray)) else json.dumps(value)
+        axes = f.create_group("axes")
+        scales = []
+        for name, values, units in layout.axes:
+            ds = axes.create_dataset(name, data=np.asarray(values, dtype=np.float64))
+            ds.attrs["units"] = units
+            ds.make_scale(name)
+            f[name] = ds  # hard link: netCDF readers look for dimensions in the same group
+            scales.append(ds)
+        trailing_scales = {}
+        for name, values in layout.trailing_axes:
+            ds = axes.create_dataset(name, data=np.asarray(values))
+            ds.make_scale(name)
+            f[name] = ds
+            trailing_scales[name] = ds
+        for spec in layout.datasets:
+            group = f.require_group(spec.group) if spec.group else f
+            full = shape + spec.trailing
+            dtype = np.dtype(spec.dtype)
+            ds = group.create_dataset(
+                spec.name,
+                shape=full,
+                dtype=dtype,
+                fillvalue=spec.fill,
+                chunks=_storage_chunks(shape, spec.trailing, dtype.itemsize),
+                compression="gzip",
+                compression_opts=4,
+                shuffle=True,
+            )
+            ds.attrs["units"] = spec.units
+            ds.attrs["long_name"] = spec.long_name or spec.name
+            for i, scale in enumerate(scales):
+                ds.dims[i].attach_scale(scale)
+            for j, (name, _) in enumerate(layout.trailing_axes[: len(spec.trailing)]):
+                ds.dims[len(shape) + j].attach_scale(trailing_scales[name])
+        prog = f.create_group("_progress")
+        prog.create_dataset("chunk_start", data=np.asarray(layout.chunk_start, dtype=np.int64))
+        prog.create_dataset("chunk_stop", data=np.asarray(layout.chunk_stop, dtype=np.int64))
+        prog.create_dataset("chunk_done", data=np.zeros(len(layout.chunk_start), dtype=np.int8))
+
+    @classmethod
+    def resume(cls, path: str | os.PathLike, digest: str) -> ResultWriter:
+        """Reopen a partly written file of the same sweep (same ``digest``)."""
+        path = Path(path)
+        if not path.exists():
+            raise ResultFileError(f"{path} does not exist, so there is nothing to resume; run without --resume")
+        f = _open(path, "r+")
+        try:
+            if f.attrs.get("format") != FORMAT_NAME or "_progress" not in f:
+                raise ResultFileError(f"{path} is not a squealjax result file; choose another -o or pass --force")
+            if f.attrs.get("spec_digest") != digest:
+                raise ResultFileError(
+                    f"{path} was written by a different sweep spec (digest {f.attrs.get('spec_digest')!r}); "
+                    "resume with the spec that created it, or pass --force to start over"
+                )
+        except BaseException:
+            f.close()
+            raise
+        return cls(path, f)
+
+    # -- writing ----------------------------------------------------------
+    @property
+    def n_chunks(self) -> int:
+        return len(self._slices)
+
+    def slices(self, index: int) -> tuple[slice, ...]:
+        return self._slices[index]
+
+    def write(self, index: int, arrays: Mapping[str, np.ndarray]) -> None:
+        """Write chunk ``index``: ``{dataset path: array of the hyperslab's shape}``;
+        then flush, mark it done, flush again."""
+        sl = self._slices[index]
+        try:
+            for name, values in arrays.items():
+                self._file[name][sl] = values
+            self._file.flush()
+            self._file["_progress/chunk_done"][index] = 1
+            self._file.flush()
+        except OSError as exc:
+            raise ResultFileError(f"cannot write chunk {index} to {self.path}: {exc} (disk full?)") from exc
+        self.chunk_done[index] = True
+
+    def finish(self) -> None:
+        """Mark the file complete (only when every chunk is done)."""
+        if self.chunk_done.all():
+            self._file.attrs["complete"] = True
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file.id.valid:
+            self._file.close()
+
+    def __enter__(self) -> ResultWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# -- reading ---------------------------------------------------------------
+@dataclass
+class SweepResult:
+    """A loaded stability map.
+
+    Attributes:
+        path: the file.
+        maps: ``{output name: array of the grid's shape}`` (``eigenvalues``:
+            complex128 with a trailing mode axis).
+        axes: ``{axis name: 1-D array}``, outer axis first.
+        derived: ``{derived parameter: grid-shaped array}``.
+        units: ``{name: unit}`` for maps, axes and derived parameters.
+        attrs: root attributes (JSON attributes decoded).
+        done: bool array of the grid's shape: which points were computed.
+        complete: True once every chunk has been written.
+    """
+
+    path: Path
+    maps: dict[str, np.ndarray]
+    axes: dict[str, np.ndarray]
+    derived: dict[str, np.ndarray]
+    units: dict[str, str]
+    attrs: dict[str, object]
+    done: np.ndarray
+    complete: bool
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(len(v) for v in self.axes.values())
+
+    @property
+    def model(self) -> str:
+        return str(self.attrs.get("model", ""))
+
+    @property
+    def spec_text(self) -> str:
+        return str(self.attrs.get("spec", ""))
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        for table in (self.maps, self.derived, self.axes):
+            if name in table:
+                return table[name]
+        raise KeyError(f"{name!r} is not in {self.path}; it has {sorted(self.maps) + sorted(self.derived)}")
+
+    def to_xarray(self):
+        """The maps as an ``xarray.Dataset`` with labelled dimensions and units
+        (needs the optional ``xarray`` extra)."""
+        try:
+            import xarray as xr
+        except ImportError:
+            raise ImportError("to_xarray() needs xarray: pip install 'squealjax[xarray]'") from None
+        dims = list(self.axes)
+        coords = {n: (n, v, {"units": self.units.get(n, "")}) for n, v in self.axes.items()}
+        variables = {}
+        for name, values in {**self.maps, **self.derived}.items():
+            extra = ["mode"] if values.ndim > len(dims) else []  # eigenvalues: one per mode
+            variables[name] = (dims + extra, values, {"units": self.units.get(name, "")})
+        variables["done"] = (dims, self.done)
+        attrs = {k: (v if isinstance(v, (str, int, float)) else json.dumps(v, default=str))
+                 for k, v in self.attrs.items()}
+        return xr.Dataset(variables, coords=coords, attrs=attrs)
+
+
+def _decode(value):
+    if isinstance(value, bytes):
+        value = value.decode()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def load(path: str | os.PathLike) -> SweepResult:
+    """Load a result file, complete or partly written (then ``done`` says which
+    points hold results; the others hold fill values: NaN, or -1 for codes)."""
+    path = Path(path)
+    if not path.exists():
+        raise ResultFileError(f"{path} does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        try:  # a file being written holds a lock; reading flushed chunks is still safe
+            f = h5py.File(path, "r", locking=False)
+        except OSError as exc:
+            raise ResultFileError(f"cannot read {path}: {exc}") from exc
+    with f:
+        if f.attrs.get("format") != FORMAT_NAME:
+            raise ResultFileError(f"{path} is not a squealjax result file (no 'format' attribute)")
+        axes = {name: f["axes"][name][...] for name in _axis_order(f)}
+        units = {name: _decode(f["axes"][name].attrs.get("units", "")) for name in axes}
+        maps, derived = {}, {}
+        for name, obj in f.items():
+            if isinstance(obj, h5py.Dataset) and name not in f["axes"]:
+                maps[name] = obj[...]
+                units[name] = _decode(obj.attrs.get("units", ""))
+        if "eigenvalues_re" in maps:
+            maps["eigenvalues"] = maps.pop("eigenvalues_re") + 1j * maps.pop("eigenvalues_im")
+            units["eigenvalues"] = units.pop("eigenvalues_re")
+            units.pop("eigenvalues_im", None)
+        if "derived" in f:
+            for name, obj in f["derived"].items():
+                derived[name] = obj[...]
+                units[name] = _decode(obj.attrs.get("units", ""))
+        attrs = {}
+        for key, value in f.attrs.items():
+            value = _decode(value)
+            if key in ("params", "units", "tolerances", "versions", "critical", "outputs") and isinstance(value, str):
+                try:
+                    value = json.loads(value)
+                except ValueError:
+                    pass
+            attrs[key] = value
+        shape = tuple(len(v) for v in axes.values())
+        done = np.zeros(shape, dtype=bool)
+        flags = f["_progress/chunk_done"][...]
+        for s, e, flag in zip(f["_progress/chunk_start"][...], f["_progress/chunk_stop"][...], flags):
+            if flag:
+                done[tuple(slice(int(a), int(b)) for a, b in zip(s, e))] = True
+        complete = bool(attrs.get("complete", False)) and bool(flags.all())
+    return SweepResult(path, maps, axes, derived, units, attrs, done, complete)
+
+
+def _axis_order(f: h5py.File) -> list[str]:
+    order = f.attrs.get("axis_order")
+    if order is not None:
+        return list(json.loads(_decode(order)))
+    return list(f["axes"])

@@ -1,0 +1,319 @@
+"""Drive a sweep: spec -> chunks -> kernels -> HDF5, in process.
+
+Each chunk of the grid (a hyperslab, see :mod:`squealjax.sweep.grid`) is
+padded to ``spec.chunk_size`` points, so every chunk runs the same compiled
+kernel; the padding repeats the chunk's last point (valid parameters) and is
+dropped before writing. Kernels are called through the public API
+(:class:`squealjax.Options`), so a sweep's numbers are exactly those of
+``squealjax.critical`` / ``eigenvalues`` at the same points.
+
+Compute and I/O overlap: while the main thread computes chunk i (JAX releases
+the GIL), one writer thread writes chunk i-1, and at most one chunk waits in
+memory, so peak memory is a few chunks whatever the sweep's size.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from squealjax import __version__
+from squealjax.analysis import Options
+from squealjax.errors import SquealjaxError
+from squealjax.io.hdf5 import Dataset, Layout, ResultWriter
+from squealjax.kernels import state
+from squealjax.sweep import grid
+from squealjax.sweep.spec import SweepSpec
+
+OUTPUT_UNITS = {"growth_rate": "1/s", "frequency": "Hz", "damping_ratio": "-", "stable": "-"}
+OUTPUT_NAMES = {
+    "critical": "critical value",
+    "status": "critical search status (0 crossing, 1 unstable at lo, 2 stable on range, -1 not computed)",
+    "changes": "stability changes along the scan (-1 not computed)",
+    "growth_rate": "growth rate max Re(lambda) of the least-stable eigenvalue",
+    "frequency": "frequency |Im(lambda)|/2pi of the least-stable eigenvalue",
+    "damping_ratio": "damping ratio -Re(lambda)/|lambda| of the least-stable eigenvalue",
+    "stable": "1 stable, 0 unstable, -1 not computed",
+    "eigenvalues_re": "real part of the eigenvalues, by decreasing real part",
+    "eigenvalues_im": "imaginary part of the eigenvalues, by decreasing real part",
+}
+
+
+class SweepInterrupted(SquealjaxError):
+    """The sweep was interrupted (Ctrl-C); the file is consistent and resumable."""
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What a progress callback receives after each chunk."""
+
+    points_done: int
+    points_total: int
+    chunks_done: int
+    chunks_total: int
+
+
+def padded_size(spec: SweepSpec) -> int:
+    """Points per compiled kernel call: the largest chunk (small sweeps need no
+    more than their own size)."""
+    return grid.chunk_capacity(spec.shape, spec.chunk_size)
+
+
+def options_for(spec: SweepSpec) -> Options:
+    search = spec.critical.search if spec.critical else Options().search
+    return Options(search=search, chunk_size=padded_size(spec), method=spec.method)
+
+
+def layout_for(spec: SweepSpec) -> Layout:
+    """The file layout of ``spec``: every dataset, axis and chunk, before computing."""
+    model = spec.model_obj
+    chunks = grid.chunk_layout(spec.shape, spec.chunk_size)
+    start = np.array([[s.start for s in c.slices] for c in chunks], dtype=np.int64)
+    stop = np.array([[s.stop for s in c.slices] for c in chunks], dtype=np.int64)
+    datasets: list[Dataset] = []
+    trailing_axes = []
+    for out in spec.outputs:
+        if out == "critical":
+            unit = model.parameter(spec.critical.over).unit
+            datasets += [
+                Dataset("critical", "f8", np.nan, unit, f"critical {spec.critical.over}"),
+                Dataset("status", "i1", -1, "-", OUTPUT_NAMES["status"]),
+                Dataset("changes", "i4", -1, "-", OUTPUT_NAMES["changes"]),
+            ]
+        elif out == "eigenvalues":
+            n = 2 * model.ndof
+            trailing_axes = [("mode", np.arange(n))]
+            datasets += [
+                Dataset("eigenvalues_re", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_re"], (n,)),
+                Dataset("eigenvalues_im", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_im"], (n,)),
+            ]
+        elif out in ("status", "changes"):
+            continue  # written with "critical"
+        elif out == "stable":
+            datasets.append(Dataset("stable", "i1", -1, "-", OUTPUT_NAMES["stable"]))
+        else:
+            datasets.append(Dataset(out, "f8", np.nan, OUTPUT_UNITS[out], OUTPUT_NAMES[out]))
+    for name, _ in spec.derived:
+        datasets.append(Dataset(name, "f8", np.nan, model.parameter(name).unit, f"derived {name}", group="derived"))
+    axes = [(a.name, a.values, model.parameter(a.name).unit) for a in spec.axes]
+    return Layout(axes, datasets, start, stop, _attributes(spec), spec.digest, trailing_axes)
+
+
+def _attributes(spec: SweepSpec) -> dict[str, object]:
+    import h5py
+    import jax
+
+    model = spec.model_obj
+    opts = options_for(spec)
+    attrs: dict[str, object] = {
+        "model": spec.model,
+        "spec": spec.text,
+        "spec_source": str(spec.source),
+        "title": spec.title or "",
+        "description": spec.description or "",
+        "params": {k: float(v) for k, v in spec.params.items()},
+        "units": {p.name: p.unit for p in model.parameters},
+        "outputs": list(spec.outputs),
+        "method": spec.method,
+        "chunk_size": spec.chunk_size,
+        "tolerances": {
+            "stability_tolerance": f"{state.STABILITY_TOLERANCE_FACTOR:g} * eps * ||A||_inf",
+            "critical_rtol": opts.search.rtol,
+            "scan_points": opts.search.scan_points,
+            "spacing": opts.search.spacing,
+        },
+        "versions": {"squealjax": __version__, "jax": jax.__version__, "numpy": np.__version__, "h5py": h5py.__version__},
+        "squealjax_version": __version__,
+    }
+    if spec.critical:
+        attrs["critical"] = {"over": spec.critical.over, "lo": spec.critical.lo, "hi": spec.critical.hi}
+    if spec.plot.contours is not None:
+        attrs["plot_contours"] = spec.plot.contours.text
+        attrs["plot_contour_label"] = spec.plot.contour_label or spec.plot.contours.text
+    for name, value in spec.params.items():
+        attrs[f"param_{name}"] = float(value)
+    return attrs
+
+
+def compute_chunk(spec: SweepSpec, opts: Options, values: dict[str, np.ndarray], shape: tuple[int, ...]) -> dict[str, np.ndarray]:
+    """Run the requested outputs on one chunk's flat point values.
+
+    ``values`` maps axis and derived names to 1-D arrays of equal length
+    ``<= opts.chunk_size``; they are padded to ``opts.chunk_size`` so every
+    chunk uses one compiled shape. Returns ``{dataset path: array of shape}``.
+    """
+    n = len(next(iter(values.values())))
+    point = grid.pad_points(values, opts.chunk_size)
+    params = {**{k: np.float64(v) for k, v in spec.params.items()}, **point}
+    out: dict[str, np.ndarray] = {}
+
+    def put(name, arr):
+        arr = np.asarray(arr)[:n]
+        out[name] = arr.reshape(shape + arr.shape[1:])
+
+    for name in spec.outputs:
+        if name == "critical":
+            c = spec.critical
+            res = opts.critical_result(spec.model, c.over, c.lo, c.hi, **params)
+            put("critical", res.value)
+            put("status", res.status)
+            put("changes", res.changes)
+        elif name == "eigenvalues":
+            lam = opts.eigenvalues(spec.model, **params)
+            put("eigenvalues_re", lam.real)
+            put("eigenvalues_im", lam.imag)
+        elif name == "stable":
+            put("stable", opts.is_stable(spec.model, **params).astype(np.int8))
+    if {"growth_rate", "frequency", "damping_ratio"} & set(spec.outputs):
+        ls = opts.least_stable(spec.model, **params)
+        for name in ("growth_rate", "frequency", "damping_ratio"):
+            if name in spec.outputs:
+                put(name, getattr(ls, name))
+    for name, _ in spec.derived:
+        put(f"derived/{name}", values[name])
+    return out
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    progress: Callable[[Progress], None] | None = None,
+) -> Path:
+    """Evaluate ``spec`` into the HDF5 file ``out``, chunk by chunk.
+
+    Args:
+        spec: a parsed sweep (:func:`squealjax.sweep.spec.load_spec`).
+        out: result file path.
+        resume: finish a partly written file of the same spec.
+        force: replace an existing file.
+        progress: called after each chunk is written.
+
+    Raises:
+        ResultFileError: existing file without ``resume``/``force``, a file
+            of another spec, a file held by another writer, a write failure.
+        SpecError: a derived parameter outside its physical range.
+        SweepInterrupted: Ctrl-C; the chunks written so far are kept.
+    """
+    out = Path(out)
+    if resume and force:
+        raise SquealjaxError("--resume and --force contradict each other: choose one")
+    if resume and out.exists():
+        writer = ResultWriter.resume(out, spec.digest)
+    else:
+        if resume:
+            raise SquealjaxError(f"{out} does not exist, so there is nothing to resume; run without --resume")
+        grid.check_grid(spec)  # a derived value out of range fails before any file is made
+        writer = ResultWriter.create(out, layout_for(spec), force=force)
+    opts = options_for(spec)
+    chunks = grid.chunk_layout(spec.shape, spec.chunk_size)
+    total_points = spec.size
+    done_points = sum(c.size for c, d in zip(chunks, writer.chunk_done) if d)
+    done_chunks = int(writer.chunk_done.sum())
+    pending: tuple[Future, int] | None = None  # (write in flight, its points)
+
+    def settle() -> None:
+        nonlocal pending, done_points, done_chunks
+        if pending is None:
+            return
+        future, size = pending
+        pending = None
+        future.result()
+        done_points += size
+        done_chunks += 1
+        if progress:
+            progress(Progress(done_points, total_points, done_chunks, len(chunks)))
+
+    try:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="squealjax-writer") as pool:
+            try:
+                for chunk in chunks:
+                    if writer.chunk_done[chunk.index]:
+                        continue
+                    values = grid.chunk_points(spec, chunk)
+                    arrays = compute_chunk(spec, opts, values, chunk.shape)
+                    settle()  # at most one write in flight: memory stays flat
+                    pending = (pool.submit(writer.write, chunk.index, arrays), chunk.size)
+                settle()
+            except KeyboardInterrupt:
+                settle()
+                raise SweepInterrupted(
+                    f"interrupted: {done_chunks} of {len(chunks)} chunks are in {out}; "
+                    "finish it with the same command and --resume"
+                ) from None
+        writer.finish()
+    finally:
+        writer.close()
+    return out
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a sweep will cost, from its spec and a short calibration run."""
+
+    points: int
+    chunks: int
+    chunk_size: int
+    bytes_uncompressed: int
+    compile_seconds: float | None
+    seconds_per_point: float | None
+
+    @property
+    def estimated_seconds(self) -> float | None:
+        return None if self.seconds_per_point is None else self.seconds_per_point * self.points
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "points": self.points,
+            "chunks": self.chunks,
+            "chunk_size": self.chunk_size,
+            "bytes_uncompressed": self.bytes_uncompressed,
+            "compile_seconds": self.compile_seconds,
+            "seconds_per_point": self.seconds_per_point,
+            "estimated_seconds": self.estimated_seconds,
+        }
+
+
+def plan(spec: SweepSpec, *, calibrate: bool = True) -> Plan:
+    """Size a sweep without running it. With ``calibrate``, one chunk of the
+    grid's first points is computed twice (compile, then steady state) to
+    estimate the time; nothing is written."""
+    layout = layout_for(spec)
+    per_point = 0
+    for ds in layout.datasets:
+        per_point += np.dtype(ds.dtype).itemsize * int(np.prod(ds.trailing, dtype=np.int64) or 1)
+    n_chunks = grid.count_chunks(spec.shape, spec.chunk_size)
+    compile_s = per_point_s = None
+    if calibrate:
+        first = next(iter(grid.iter_chunks(spec.shape, spec.chunk_size)))
+        values = grid.chunk_points(spec, first)
+        grid.check_chunk_values(spec, values)
+        opts = options_for(spec)
+        t0 = time.perf_counter()
+        compute_chunk(spec, opts, values, first.shape)
+        t1 = time.perf_counter()
+        compute_chunk(spec, opts, values, first.shape)
+        t2 = time.perf_counter()
+        per_point_s = (t2 - t1) / opts.chunk_size  # a padded chunk costs a full chunk
+        compile_s = max(0.0, (t1 - t0) - (t2 - t1))
+    return Plan(spec.size, n_chunks, spec.chunk_size, per_point * spec.size, compile_s, per_point_s)
+
+
+def describe_seconds(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "unknown"
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
