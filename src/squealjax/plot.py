@@ -119,8 +119,9 @@ def _curves(result: SweepResult, ax) -> None:
         ax.plot(x, y, "-", lw=1.8)
         status = result.maps.get("status")
         if status is not None and np.any(status == 2):
-            ax.plot(x[status == 2], np.full(np.sum(status == 2), np.nanmax(y) if np.isfinite(y).any() else 1.0),
-                    "g.", ms=3, label="stable on the whole range")
+            crit = result.attrs.get("critical") or {}
+            ax.fill_between(x, 0, 1, where=status == 2, transform=ax.get_xaxis_transform(), color="g", alpha=0.15,
+                            label=f"stable for {crit.get('over', '')} up to {crit.get('hi', 'hi')}")
             ax.legend(loc="best")
         ax.set_ylabel(f"{_critical_name(result)} ({result.units.get('critical', '')})")
         if _is_log(y[np.isfinite(y)]) if np.isfinite(y).sum() > 2 else False:
@@ -135,8 +136,8 @@ def _curves(result: SweepResult, ax) -> None:
         ax.set_xscale("log")
     ax.set_xlabel(_label(result, name))
     for dname, values in result.derived.items():
-        secondary = ", ".join(f"{dname} = {values[i]:.4g}" for i in (0, -1))
-        ax.text(0.01, 0.99, f"derived: {secondary} (ends)", transform=ax.transAxes, va="top", fontsize=8)
+        ax.text(0.01, 0.99, f"{dname} from {values[0]:.4g} to {values[-1]:.4g} {result.units.get(dname, '')}",
+                transform=ax.transAxes, va="top", fontsize=8)
     ax.set_title(_title(result, f"critical value over {name}"))
     ax.grid(True, which="both", alpha=0.3)
 

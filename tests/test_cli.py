@@ -1,0 +1,101 @@
+"""The command line: output formats, and one-line errors with exit status 1."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import squealjax as sj
+from squealjax.cli import app
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, list(args))
+
+
+def test_models_lists_every_model_with_units_and_defaults():
+    res = invoke("models")
+    assert res.exit_code == 0
+    for m in sj.models():
+        assert m.name in res.output
+    assert "rad/s" in res.output and "2*Theta" in res.output
+    data = json.loads(invoke("models", "--json").output)
+    assert {p["name"] for p in data["hoffmann"]["parameters"]} == set(sj.model("hoffmann").parameter_names)
+
+
+def test_eig_json_matches_api():
+    res = invoke("eig", "vonwagner", "--set", "Omega=40", "--set", "k=5e6", "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.output)
+    lam = np.array([complex(a, b) for a, b in data["eigenvalues"]])
+    np.testing.assert_array_equal(lam, sj.eigenvalues("vonwagner", Omega=40.0, k=5e6))
+    assert data["stable"] is bool(sj.is_stable("vonwagner", Omega=40.0, k=5e6))
+
+
+def test_critical_json_crossing_and_stable():
+    data = json.loads(invoke("critical", "vonwagner", "--over", "Omega", "--lo", "0.01", "--hi", "1e4", "--json").output)
+    assert data["status"] == "crossing"
+    assert data["critical"] == float(sj.critical("vonwagner", "Omega", 1e-2, 1e4))
+    data = json.loads(invoke("critical", "vonwagner", "--over", "Omega", "--lo", "0.01", "--hi", "1e4",
+                             "--set", "k=1e5", "--json").output)
+    assert data["status"] == "stable" and data["critical"] is None
+    text = invoke("critical", "hoffmann", "--over", "mu", "--lo", "0", "--hi", "2").output
+    assert text.startswith("mu_crit = ")
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("eig", "nosuch"), "unknown model 'nosuch'; valid models: hoffmann"),
+        (("eig", "vonwagner", "--set", "m=3"), "has no parameter 'm'; valid names: h, r"),
+        (("eig", "vonwagner", "--set", "Omega"), "--set expects NAME=VALUE"),
+        (("eig", "vonwagner", "--set", "Omega=fast"), "'fast' is not a number"),
+        (("eig", "vonwagner", "--set", "Omega=-1"), "Omega.*outside its physical range"),
+        (("critical", "vonwagner", "--over", "Omega", "--lo", "10", "--hi", "1"), "lo must be less than hi"),
+        (("critical", "vonwagner", "--over", "Omega", "--lo", "0", "--hi", "1"), "lo of the search over 'Omega'"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_1(args, message):
+    res = invoke(*args)
+    assert res.exit_code == 1
+    assert "Traceback" not in res.output
+    assert res.output.startswith("error: ")
+    assert len(res.output.strip().splitlines()) == 1
+    import re
+
+    assert re.search(message, res.output), res.output
+
+
+def test_sweep_plan_info_plot(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        'model = "vonwagner"\n[axes]\nk = { start = 2e6, stop = 2e7, num = 30, scale = "log" }\n'
+        '[critical]\nover = "Omega"\nlo = 1e-2\nhi = 1e4\n'
+    )
+    out = tmp_path / "s.h5"
+    res = invoke("plan", str(spec), "--json")
+    assert res.exit_code == 0, res.output
+    plan = json.loads(res.output)
+    assert plan["points"] == 30 and plan["chunks"] == 1 and plan["estimated_seconds"] > 0
+    res = invoke("sweep", str(spec), "-o", str(out))
+    assert res.exit_code == 0, res.output
+    res = invoke("sweep", str(spec), "-o", str(out))
+    assert res.exit_code == 1 and "already exists" in res.output
+    info = json.loads(invoke("info", str(out), "--json").output)
+    assert info["complete"] and info["points_done"] == 30
+    assert info["outputs"]["status"]["crossing"] + info["outputs"]["status"]["stable"] == 30
+    res = invoke("plot", str(out), "-o", str(tmp_path / "s.png"))
+    assert res.exit_code == 0 and (tmp_path / "s.png").stat().st_size > 10_000
+
+
+def test_malformed_sweep_file_names_the_key(tmp_path):
+    spec = tmp_path / "bad.toml"
+    spec.write_text('model = "vonwagner"\n[axes]\nk = { start = 1e5, stop = 2e7, num = "many" }\n')
+    res = invoke("sweep", str(spec), "-o", str(tmp_path / "x.h5"))
+    assert res.exit_code == 1 and "axes.k.num" in res.output
+    assert not (tmp_path / "x.h5").exists()
