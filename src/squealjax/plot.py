@@ -48,7 +48,9 @@ def _is_log(values: np.ndarray) -> bool:
 
 
 def _title(result: SweepResult, fallback: str) -> str:
-    return str(result.attrs.get("title") or fallback)
+    import textwrap
+
+    return "\n".join(textwrap.wrap(str(result.attrs.get("title") or fallback), 70))
 
 
 def _critical_name(result: SweepResult) -> str:
