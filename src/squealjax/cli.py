@@ -146,24 +146,44 @@ def critical_command(
     rtol: Annotated[float, typer.Option(help="Relative tolerance of the bisection.")] = 1e-12,
     as_json: JsonOption = False,
 ) -> None:
-    """Smallest value of --over in [--lo, --hi] at which the model is unstable.
+    """Smallest value of --over in [--lo, --hi] at which the model is unstable,
+    with its onset record.
 
     Status: 'crossing' (found), 'unstable_at_lo' (critical = lo) or 'stable'
-    (no instability on the range; critical is null in --json).
+    (no instability on the range; critical is null in --json). Also reported:
+    the onset frequency (Hz) of the crossing mode, the crossing slope
+    d(Re lambda)/d(over), the least-stable eigenvalue at --hi, every
+    stability change on the range (re-stabilisation), and the mechanism
+    (mode coupling or negative damping).
     """
     import squealjax as sj
+    from squealjax.kernels.onset import Mechanism
+    from squealjax.onset import hopf_with
 
     params = parse_assignments(set_)
     opts = sj.Options(search=sj.Search(scan_points=scan_points, rtol=rtol))
-    res = opts.critical_result(model, over, lo, hi, **params)
-    status = sj.Status(int(res.status)).name.lower()
-    value = float(res.value)
+    rec = hopf_with(opts, model, over, lo, hi, params)
+    status = sj.Status(int(rec.status)).name.lower()
+    value = float(rec.critical)
     unit = sj.model(model).parameter(over).unit
+
+    def num(x):
+        x = float(x)
+        return None if math.isnan(x) else x
+
+    changes = [
+        {"value": float(v), "direction": "loses stability" if int(d) > 0 else "regains stability"}
+        for v, d in zip(rec.change_values, rec.change_directions) if int(d) != 0
+    ]
+    mechanism = Mechanism(int(rec.mechanism)).name.lower()
     if as_json:
         typer.echo(json.dumps({
             "model": model, "over": over, "lo": lo, "hi": hi, "params": params,
-            "critical": None if math.isnan(value) else value, "status": status,
-            "stability_changes": int(res.changes), "unit": unit,
+            "critical": num(value), "status": status, "unit": unit,
+            "stability_changes": int(rec.changes), "changes": changes,
+            "onset_frequency_hz": num(rec.onset_frequency), "crossing_slope": num(rec.crossing_slope),
+            "growth_rate_at_hi": num(rec.growth_at_hi), "frequency_at_hi_hz": num(rec.frequency_at_hi),
+            "mechanism": mechanism,
         }))
         return
     if status == "stable":
@@ -172,9 +192,13 @@ def critical_command(
         typer.echo(f"already unstable at {over} = lo = {lo:g} {unit}")
     else:
         typer.echo(f"{over}_crit = {value:.12g} {unit}")
-    if int(res.changes) > 1:
-        typer.echo(f"note: stability changes {int(res.changes)} times on the scan (re-stabilises)")
-
+        typer.echo(f"  onset frequency  {float(rec.onset_frequency):.6g} Hz  ({mechanism.replace('_', ' ')})")
+        typer.echo(f"  crossing slope   {float(rec.crossing_slope):.6g} (1/s) per {unit}")
+    typer.echo(f"  at {over} = hi: growth rate {float(rec.growth_at_hi):.6g} 1/s, frequency {float(rec.frequency_at_hi):.6g} Hz")
+    if len(changes) > 1 or int(rec.changes) > 1:
+        typer.echo(f"  {int(rec.changes)} stability changes on the scan:")
+        for c in changes:
+            typer.echo(f"    {over} = {c['value']:.10g} {unit}: {c['direction']}")
 
 
 # -- sweeps -----------------------------------------------------------------

@@ -52,6 +52,7 @@ class Dataset:
     long_name: str = ""
     trailing: tuple[int, ...] = ()
     group: str = ""  # "" for the root, "derived" for derived parameters
+    trailing_axis: str | None = None  # name of the trailing dimension (one of Layout.trailing_axes)
 
 
 @dataclass(frozen=True)
@@ -189,8 +190,9 @@ class ResultWriter:
             ds.attrs["long_name"] = spec.long_name or spec.name
             for i, scale in enumerate(scales):
                 ds.dims[i].attach_scale(scale)
-            for j, (name, _) in enumerate(layout.trailing_axes[: len(spec.trailing)]):
-                ds.dims[len(shape) + j].attach_scale(trailing_scales[name])
+            if spec.trailing_axis is not None:
+                ds.dims[len(shape)].attach_scale(trailing_scales[spec.trailing_axis])
+                ds.attrs["trailing_axis"] = spec.trailing_axis
         prog = f.create_group("_progress")
         prog.create_dataset("chunk_start", data=np.asarray(layout.chunk_start, dtype=np.int64))
         prog.create_dataset("chunk_stop", data=np.asarray(layout.chunk_stop, dtype=np.int64))
@@ -270,6 +272,8 @@ class SweepResult:
         attrs: root attributes (JSON attributes decoded).
         done: bool array of the grid's shape: which points were computed.
         complete: True once every chunk has been written.
+        trailing: ``{map name: name of its trailing dimension}`` for maps
+            with one more dimension than the grid (``eigenvalues``: ``mode``).
     """
 
     path: Path
@@ -280,6 +284,7 @@ class SweepResult:
     attrs: dict[str, object]
     done: np.ndarray
     complete: bool
+    trailing: dict[str, str] = field(default_factory=dict)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -310,7 +315,7 @@ class SweepResult:
         coords = {n: (n, v, {"units": self.units.get(n, "")}) for n, v in self.axes.items()}
         variables = {}
         for name, values in {**self.maps, **self.derived}.items():
-            extra = ["mode"] if values.ndim > len(dims) else []  # eigenvalues: one per mode
+            extra = [self.trailing.get(name, f"{name}_index")] if values.ndim > len(dims) else []
             variables[name] = (dims + extra, values, {"units": self.units.get(name, "")})
         variables["done"] = (dims, self.done)
         attrs = {k: (v if isinstance(v, (str, int, float)) else json.dumps(v, default=str))
@@ -344,15 +349,18 @@ def load(path: str | os.PathLike) -> SweepResult:
             raise ResultFileError(f"{path} is not a squealjax result file (no 'format' attribute)")
         axes = {name: f["axes"][name][...] for name in _axis_order(f)}
         units = {name: _decode(f["axes"][name].attrs.get("units", "")) for name in axes}
-        maps, derived = {}, {}
+        maps, derived, trailing = {}, {}, {}
         for name, obj in f.items():
             if isinstance(obj, h5py.Dataset) and name not in f["axes"]:
                 maps[name] = obj[...]
                 units[name] = _decode(obj.attrs.get("units", ""))
+                if "trailing_axis" in obj.attrs:
+                    trailing[name] = _decode(obj.attrs["trailing_axis"])
         if "eigenvalues_re" in maps:
             maps["eigenvalues"] = maps.pop("eigenvalues_re") + 1j * maps.pop("eigenvalues_im")
             units["eigenvalues"] = units.pop("eigenvalues_re")
             units.pop("eigenvalues_im", None)
+            trailing["eigenvalues"] = "mode"
         if "derived" in f:
             for name, obj in f["derived"].items():
                 derived[name] = obj[...]
@@ -373,7 +381,7 @@ def load(path: str | os.PathLike) -> SweepResult:
             if flag:
                 done[tuple(slice(int(a), int(b)) for a, b in zip(s, e))] = True
         complete = bool(attrs.get("complete", False)) and bool(flags.all())
-    return SweepResult(path, maps, axes, derived, units, attrs, done, complete)
+    return SweepResult(path, maps, axes, derived, units, attrs, done, complete, trailing)
 
 
 def _axis_order(f: h5py.File) -> list[str]:

@@ -29,6 +29,8 @@ from squealjax.analysis import Options
 from squealjax.errors import SquealjaxError
 from squealjax.io.hdf5 import Dataset, Layout, ResultWriter
 from squealjax.kernels import state
+from squealjax.onset import FIELDS as HOPF_FIELDS
+from squealjax.onset import MAX_CHANGES, hopf_with
 from squealjax.sweep import grid
 from squealjax.sweep.spec import SweepSpec
 
@@ -43,6 +45,13 @@ OUTPUT_NAMES = {
     "stable": "1 stable, 0 unstable, -1 not computed",
     "eigenvalues_re": "real part of the eigenvalues, by decreasing real part",
     "eigenvalues_im": "imaginary part of the eigenvalues, by decreasing real part",
+    "onset_frequency": "frequency Im(lambda)/2pi of the crossing eigenvalue at the critical value",
+    "crossing_slope": "d Re(lambda)/d over of the crossing eigenvalue at the critical value",
+    "growth_at_hi": "growth rate of the least-stable eigenvalue at hi",
+    "frequency_at_hi": "frequency of the least-stable eigenvalue at hi",
+    "mechanism": "onset mechanism: 1 mode coupling, 2 negative damping, 0 no crossing, -1 not computed",
+    "change_values": "every stability change on the scan (unstable side; NaN padding)",
+    "change_directions": "+1 loses stability, -1 regains it, 0 padding",
 }
 
 
@@ -89,13 +98,26 @@ def layout_for(spec: SweepSpec) -> Layout:
             ]
         elif out == "eigenvalues":
             n = 2 * model.ndof
-            trailing_axes = [("mode", np.arange(n))]
+            trailing_axes.append(("mode", np.arange(n)))
             datasets += [
-                Dataset("eigenvalues_re", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_re"], (n,)),
-                Dataset("eigenvalues_im", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_im"], (n,)),
+                Dataset("eigenvalues_re", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_re"], (n,), trailing_axis="mode"),
+                Dataset("eigenvalues_im", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_im"], (n,), trailing_axis="mode"),
             ]
         elif out in ("status", "changes"):
             continue  # written with "critical"
+        elif out == "hopf":
+            unit = model.parameter(spec.critical.over).unit
+            K = MAX_CHANGES
+            trailing_axes.append(("change", np.arange(K)))
+            datasets += [
+                Dataset("onset_frequency", "f8", np.nan, "Hz", OUTPUT_NAMES["onset_frequency"]),
+                Dataset("crossing_slope", "f8", np.nan, f"1/s per {unit}", OUTPUT_NAMES["crossing_slope"]),
+                Dataset("growth_at_hi", "f8", np.nan, "1/s", OUTPUT_NAMES["growth_at_hi"]),
+                Dataset("frequency_at_hi", "f8", np.nan, "Hz", OUTPUT_NAMES["frequency_at_hi"]),
+                Dataset("mechanism", "i1", -1, "-", OUTPUT_NAMES["mechanism"]),
+                Dataset("change_values", "f8", np.nan, unit, OUTPUT_NAMES["change_values"], (K,), trailing_axis="change"),
+                Dataset("change_directions", "i1", 0, "-", OUTPUT_NAMES["change_directions"], (K,), trailing_axis="change"),
+            ]
         elif out == "stable":
             datasets.append(Dataset("stable", "i1", -1, "-", OUTPUT_NAMES["stable"]))
         else:
@@ -159,7 +181,12 @@ def compute_chunk(spec: SweepSpec, opts: Options, values: dict[str, np.ndarray],
         out[name] = arr.reshape(shape + arr.shape[1:])
 
     for name in spec.outputs:
-        if name == "critical":
+        if name == "critical" and "hopf" in spec.outputs:
+            c = spec.critical
+            rec = hopf_with(opts, spec.model, c.over, c.lo, c.hi, params)
+            for field in HOPF_FIELDS:
+                put(field, getattr(rec, field))
+        elif name == "critical":
             c = spec.critical
             res = opts.critical_result(spec.model, c.over, c.lo, c.hi, **params)
             put("critical", res.value)

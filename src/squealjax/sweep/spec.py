@@ -58,7 +58,7 @@ AXIS_SCALES = ("linear", "log")
 CRITICAL_KEYS = ("over", "lo", "hi", "scan_points", "rtol", "spacing")
 PLOT_KEYS = ("contours", "contour_label")
 #: Every output a sweep can store. ``status`` and ``changes`` come with ``critical``.
-OUTPUTS = ("critical", "status", "changes", "growth_rate", "frequency", "damping_ratio", "eigenvalues", "stable")
+OUTPUTS = ("critical", "status", "changes", "growth_rate", "frequency", "damping_ratio", "eigenvalues", "stable", "hopf")
 CRITICAL_OUTPUTS = ("critical", "status", "changes")
 DEFAULT_OUTPUTS = ("growth_rate", "frequency", "damping_ratio")
 METHODS = ("auto", "eigenvalues")
@@ -573,11 +573,11 @@ class _Parser:
             if name in seen:
                 raise self.error("outputs", f"lists {name!r} twice; list each output once")
             seen.append(name)
-        wants_critical = any(n in CRITICAL_OUTPUTS for n in seen)
+        wants_critical = any(n in CRITICAL_OUTPUTS + ("hopf",) for n in seen)
         if wants_critical and critical is None:
             raise self.error(
                 "outputs",
-                f"{[n for n in seen if n in CRITICAL_OUTPUTS][0]!r} needs a [critical] table "
+                f"{[n for n in seen if n in CRITICAL_OUTPUTS + ('hopf',)][0]!r} needs a [critical] table "
                 '(e.g. [critical] over = "Omega", lo = 1e-2, hi = 1e4); add one or remove it from outputs',
             )
         if critical is not None and "critical" not in seen:

@@ -1,0 +1,131 @@
+"""The Hopf (flutter onset) record of one point: every stability change along
+``[lo, hi]``, and at the first loss of stability the crossing mode's
+frequency, its crossing slope and the mechanism.
+
+Per point, like :func:`squealjax.kernels.critical.critical_point`: one scan of
+the stability indicator, then a fixed number of bisection steps for each of
+the first ``max_changes`` stability changes on the scan (all vmapped, fixed
+shapes, no raising). At the first destabilising change ``c`` the eigenvalue
+with the largest real part is the crossing one; its derivative follows from
+first-order perturbation theory, ``d lambda = y^H (dA) x / (y^H x)`` with
+``x``, ``y`` its right and left eigenvectors and ``dA`` the derivative of the
+state matrix along ``over`` (forward-mode autodiff), so no finite difference
+is involved.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import jax
+import jax.numpy as jnp
+
+from squealjax.kernels.pointwise import Indicator, Params, state_matrix
+from squealjax.kernels.critical import Status
+from squealjax.models import Model
+
+#: Relative frequency gap ``|Im l_c - Im l_p| / |l_c|`` between the crossing
+#: eigenvalue and its nearest partner (upper half-plane) below which an onset
+#: is classed as mode coupling: the two modes' frequencies have approached
+#: (for undamped models they merge exactly at the boundary). A mode that
+#: crosses with no partner that close is classed as negative damping.
+COUPLING_GAP = 0.05
+
+
+class Mechanism(enum.IntEnum):
+    """How the first loss of stability happens (stored as int8)."""
+
+    NONE = 0  #: no crossing on the range (stable, or unstable already at lo)
+    MODE_COUPLING = 1  #: two modes' frequencies approach and merge at the crossing
+    NEGATIVE_DAMPING = 2  #: a single mode's damping changes sign, no partner nearby
+
+
+def hopf_point(
+    model: Model,
+    indicator: Indicator,
+    over: str,
+    scan: jnp.ndarray,
+    log_spacing: bool,
+    steps: int,
+    max_changes: int,
+    params: Params,
+):
+    """The onset record at one point.
+
+    Returns a dict of scalars / ``(max_changes,)`` arrays:
+        critical (float64), status (int8 Status), changes (int32, on the scan),
+        change_values (float64, NaN-padded: the unstable end of each refined
+        change), change_directions (int8: +1 loses, -1 regains stability,
+        0 padding), onset_frequency (Hz), crossing_slope (d Re lambda /
+        d over at the crossing, 1/s per unit of over), growth_at_hi (1/s),
+        frequency_at_hi (Hz), mechanism (int8 Mechanism).
+    """
+    S = scan.shape[0]
+
+    def unstable(x):
+        return indicator(model, {**params, over: x}) > 0
+
+    flags = jax.vmap(unstable)(scan)
+    flips = flags[1:] != flags[:-1]
+    n_changes = jnp.sum(flips).astype(jnp.int32)
+    (where,) = jnp.nonzero(flips, size=max_changes, fill_value=S - 2)
+    valid = jnp.arange(max_changes) < n_changes
+
+    def refine(i):
+        lo_unstable = flags[i]
+        a, b = scan[i], scan[i + 1]  # flags[i] != flags[i+1]
+
+        def step(_, ab):
+            a, b = ab
+            mid = jnp.sqrt(a * b) if log_spacing else 0.5 * (a + b)
+            same_as_a = unstable(mid) == lo_unstable
+            return jnp.where(same_as_a, mid, a), jnp.where(same_as_a, b, mid)
+
+        a, b = jax.lax.fori_loop(0, steps, step, (a, b))
+        # report the unstable end, like critical_point
+        return jnp.where(lo_unstable, a, b), jnp.where(lo_unstable, -1, 1).astype(jnp.int8)
+
+    values, directions = jax.vmap(refine)(where)
+    values = jnp.where(valid, values, jnp.nan)
+    directions = jnp.where(valid, directions, 0).astype(jnp.int8)
+
+    status = jnp.where(
+        flags[0], Status.UNSTABLE_AT_LO, jnp.where(jnp.any(flags), Status.CROSSING, Status.STABLE)
+    ).astype(jnp.int8)
+    crossing = status == Status.CROSSING
+    # the first change of a point stable at lo is its first loss of stability
+    c = jnp.where(crossing, values[0], scan[0])
+    critical = jnp.where(crossing, c, jnp.where(status == Status.UNSTABLE_AT_LO, scan[0], jnp.nan))
+
+    def A_of(x):
+        return state_matrix(model, {**params, over: x})
+
+    A, dA = jax.jvp(A_of, (c,), (jnp.ones_like(c),))
+    lam, left, right = jax.lax.linalg.eig(A, compute_left_eigenvectors=True, compute_right_eigenvectors=True)
+    k = jnp.argmax(jnp.where(lam.imag >= 0, lam.real, -jnp.inf))  # of a pair, the upper member
+    lam_c, x, y = lam[k], right[:, k], left[:, k]
+    dlam = jnp.vdot(y, dA.astype(lam.dtype) @ x) / jnp.vdot(y, x)
+    onset_frequency = jnp.abs(lam_c.imag) / (2 * jnp.pi)
+    slope = dlam.real
+
+    others = jnp.where((jnp.arange(lam.shape[0]) != k) & (lam.imag >= 0), jnp.abs(lam.imag - jnp.abs(lam_c.imag)), jnp.inf)
+    gap = jnp.min(others) / jnp.maximum(jnp.abs(lam_c), 1e-300)
+    mechanism = jnp.where(
+        crossing, jnp.where(gap < COUPLING_GAP, Mechanism.MODE_COUPLING, Mechanism.NEGATIVE_DAMPING), Mechanism.NONE
+    ).astype(jnp.int8)
+
+    lam_hi = jnp.linalg.eigvals(A_of(scan[-1]))
+    top = lam_hi[jnp.argmax(lam_hi.real)]
+    nan = jnp.nan
+    return {
+        "critical": critical,
+        "status": status,
+        "changes": n_changes,
+        "change_values": values,
+        "change_directions": directions,
+        "onset_frequency": jnp.where(crossing, onset_frequency, nan),
+        "crossing_slope": jnp.where(crossing, slope, nan),
+        "growth_at_hi": top.real,
+        "frequency_at_hi": jnp.abs(top.imag) / (2 * jnp.pi),
+        "mechanism": mechanism,
+    }

@@ -1,0 +1,108 @@
+"""The Hopf record: onset frequency, crossing slope, every stability change,
+mechanism tag; checked against numpy eigenvalues and finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import squealjax as sj
+from squealjax.kernels.onset import Mechanism
+from squealjax.onset import hopf
+
+CASES = [
+    ("vonwagner", "Omega", 1e-2, 1e4, {}),
+    ("vonwagner", "Omega", 1e-2, 1e4, {"k": 8e6, "mu": 0.5}),
+    ("shin", "alpha", 0.0, 1.0, {}),
+    ("popp", "mu", 0.0, 2.0, {}),
+    ("popp-preload", "mu", 0.0, 2.0, {}),
+]
+
+
+def numpy_state_matrix(model, **params):
+    """State matrix from the model's M, D, K, assembled and solved in numpy."""
+    mdl = sj.model(model)
+    values, _ = mdl.resolve(params)
+    M, D, K = (np.asarray(X) for X in mdl.build(values))
+    n = M.shape[-1]
+    return np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, D)]])
+
+
+def top_eigenvalue(model, **params):
+    lam = np.linalg.eigvals(numpy_state_matrix(model, **params))
+    lam = lam[lam.imag >= 0]
+    return lam[np.argmax(lam.real)]
+
+
+@pytest.mark.parametrize("model, over, lo, hi, params", CASES)
+def test_onset_frequency_and_slope_match_numpy_and_finite_differences(model, over, lo, hi, params):
+    rec = hopf(model, over, lo, hi, **params)
+    assert rec.status == sj.Status.CROSSING
+    c = float(rec.critical)
+    # the record's critical value is the critical search's, exactly
+    assert c == float(sj.critical(model, over, lo, hi, **params))
+    lam = top_eigenvalue(model, **params, **{over: c})
+    # eigenvalue condition ~1: numpy and the kernel agree to rounding of |lambda|
+    np.testing.assert_allclose(float(rec.onset_frequency), lam.imag / (2 * np.pi), rtol=1e-9)
+    h = 1e-6 * c
+    g = [top_eigenvalue(model, **params, **{over: c + s * h}).real for s in (-1, 1)]
+    fd = (g[1] - g[0]) / (2 * h)
+    # central difference: truncation O(h^2) and rounding ~eps|lambda|/h, both < 1e-5 relative here
+    np.testing.assert_allclose(float(rec.crossing_slope), fd, rtol=1e-5)
+    hi_lam = top_eigenvalue(model, **params, **{over: hi})
+    np.testing.assert_allclose(float(rec.growth_at_hi), hi_lam.real, rtol=1e-8, atol=1e-9 * abs(hi_lam))
+    np.testing.assert_allclose(float(rec.frequency_at_hi), abs(hi_lam.imag) / (2 * np.pi), rtol=1e-9, atol=1e-9)
+
+
+def _restabilising_model():
+    # One mass whose damping (p - 1)(p - 2) is negative only for 1 < p < 2:
+    # it loses stability at p = 1 and regains it at p = 2, exactly.
+    def matrices(p):
+        c = (p["p"] - 1.0) * (p["p"] - 2.0)
+        return sj.matrix([[1.0]]), sj.matrix([[c]]), sj.matrix([[p["k"]]])
+
+    return sj.Model(
+        name="test-restabilising", title="window of negative damping", reference="test", ndof=1,
+        parameters=(sj.Parameter("p", "-", 0.0, "control parameter"),
+                    sj.Parameter("k", "N/m", 100.0, "stiffness", 0.0)),
+        matrices=matrices,
+    )
+
+
+def test_restabilisation_reports_both_crossings():
+    mdl = _restabilising_model()
+    rec = hopf(mdl, "p", 0.0, 3.0)
+    assert int(rec.changes) == 2
+    np.testing.assert_allclose(rec.change_values[:2], [1.0, 2.0], rtol=1e-9)
+    assert list(rec.change_directions) == [1, -1, 0, 0]
+    assert np.isnan(rec.change_values[2:]).all()
+    assert float(rec.critical) == pytest.approx(1.0, rel=1e-9)
+    assert float(rec.growth_at_hi) < 0  # stable again at hi
+    np.testing.assert_allclose(float(rec.crossing_slope), 0.5, rtol=1e-6)  # Re lambda = -c/2, dc/dp = -1 at p=1
+    assert rec.mechanism == Mechanism.NEGATIVE_DAMPING
+
+
+def test_mechanism_tags():
+    assert hopf("hoffmann", "mu", 0.0, 2.0).mechanism == Mechanism.MODE_COUPLING
+    assert hopf("shin", "alpha", 0.0, 1.0).mechanism == Mechanism.NEGATIVE_DAMPING
+    assert hopf("shin", "N", 0.0, 1e5).mechanism == Mechanism.NEGATIVE_DAMPING
+    stable = hopf("vonwagner", "Omega", 1e-2, 1e4, k=1e5)
+    assert stable.status == sj.Status.STABLE and stable.mechanism == Mechanism.NONE
+    assert np.isnan(stable.onset_frequency) and np.isnan(stable.critical)
+
+
+def test_vectorised_record_matches_scalar_calls():
+    k = np.array([3e6, 6e6, 1.2e7])
+    rec = hopf("vonwagner", "Omega", 1e-2, 1e4, k=k)
+    assert rec.change_values.shape == (3, 4)
+    for i, ki in enumerate(k):
+        one = hopf("vonwagner", "Omega", 1e-2, 1e4, k=ki)
+        assert float(one.critical) == rec.critical[i]
+        np.testing.assert_allclose(one.onset_frequency, rec.onset_frequency[i], rtol=1e-12)
+
+
+def test_hopf_input_errors():
+    with pytest.raises(sj.ParameterError, match="cannot also be given"):
+        hopf("vonwagner", "Omega", 1e-2, 1e4, Omega=3.0)
+    with pytest.raises(sj.ParameterError, match="lo must be less than hi"):
+        hopf("vonwagner", "Omega", 10.0, 1.0)
