@@ -201,6 +201,44 @@ def critical_command(
             typer.echo(f"    {over} = {c['value']:.10g} {unit}: {c['direction']}")
 
 
+@command("sensitivity")
+def sensitivity_command(
+    model: Annotated[str, typer.Argument(help="Model name (see `squealjax models`).")],
+    over: Annotated[str, typer.Option("--over", help="Parameter searched over, e.g. Omega.")],
+    lo: Annotated[float, typer.Option("--lo", help="Lower end of the search range.")],
+    hi: Annotated[float, typer.Option("--hi", help="Upper end of the search range.")],
+    wrt: Annotated[list[str], typer.Option("--wrt", help="Parameter to differentiate with respect to; repeatable.")],
+    set_: SetOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Derivatives of the critical value with respect to design parameters.
+
+    Computed by the implicit function theorem on the crossing eigenvalue's
+    real part, with exact (autodiff) derivatives of the state matrix: no
+    finite differences. Units: unit of --over per unit of each --wrt.
+    """
+    import squealjax as sj
+    from squealjax.sensitivity import sensitivity_with
+
+    params = parse_assignments(set_)
+    res = sensitivity_with(sj.Options(), model, over, lo, hi, wrt, params)
+    mdl = sj.model(model)
+    value = float(res.critical)
+    status = sj.Status(int(res.status)).name.lower()
+    derivs = {p: float(v) for p, v in res.derivatives.items()}
+    if as_json:
+        clean = {p: (None if math.isnan(v) else v) for p, v in derivs.items()}
+        typer.echo(json.dumps({"model": model, "over": over, "critical": None if math.isnan(value) else value,
+                               "status": status, "derivatives": clean}))
+        return
+    if status != "crossing":
+        typer.echo(f"no crossing ({status}): no derivative")
+        return
+    typer.echo(f"{over}_crit = {value:.12g} {mdl.parameter(over).unit}")
+    for p, v in derivs.items():
+        typer.echo(f"  d {over}_crit / d {p:<6} = {v: .8g} ({mdl.parameter(over).unit}) per ({mdl.parameter(p).unit})")
+
+
 # -- sweeps -----------------------------------------------------------------
 SpecArg = Annotated[Path, typer.Argument(help="Sweep file (TOML), e.g. sweeps/fig10_pad_stiffness.toml.")]
 QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]

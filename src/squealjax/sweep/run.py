@@ -31,8 +31,9 @@ from squealjax.io.hdf5 import Dataset, Layout, ResultWriter
 from squealjax.kernels import state
 from squealjax.onset import FIELDS as HOPF_FIELDS
 from squealjax.onset import MAX_CHANGES, hopf_with
+from squealjax.sensitivity import sensitivity_with
 from squealjax.sweep import grid
-from squealjax.sweep.spec import SweepSpec
+from squealjax.sweep.spec import SENSITIVITY_PREFIX, SweepSpec
 
 OUTPUT_UNITS = {"growth_rate": "1/s", "frequency": "Hz", "damping_ratio": "-", "stable": "-"}
 OUTPUT_NAMES = {
@@ -105,6 +106,11 @@ def layout_for(spec: SweepSpec) -> Layout:
             ]
         elif out in ("status", "changes"):
             continue  # written with "critical"
+        elif out.startswith(SENSITIVITY_PREFIX):
+            over = spec.critical.over
+            p = out[len(SENSITIVITY_PREFIX):]
+            datasets.append(Dataset(out, "f8", np.nan, f"({model.parameter(over).unit}) per ({model.parameter(p).unit})",
+                                    f"d {over}_crit / d {p}"))
         elif out == "hopf":
             unit = model.parameter(spec.critical.over).unit
             K = MAX_CHANGES
@@ -198,6 +204,12 @@ def compute_chunk(spec: SweepSpec, opts: Options, values: dict[str, np.ndarray],
             put("eigenvalues_im", lam.imag)
         elif name == "stable":
             put("stable", opts.is_stable(spec.model, **params).astype(np.int8))
+    wrt = [n[len(SENSITIVITY_PREFIX):] for n in spec.outputs if n.startswith(SENSITIVITY_PREFIX)]
+    if wrt:
+        c = spec.critical
+        sens = sensitivity_with(opts, spec.model, c.over, c.lo, c.hi, wrt, params)
+        for p in wrt:
+            put(SENSITIVITY_PREFIX + p, sens.derivatives[p])
     if {"growth_rate", "frequency", "damping_ratio"} & set(spec.outputs):
         ls = opts.least_stable(spec.model, **params)
         for name in ("growth_rate", "frequency", "damping_ratio"):

@@ -62,6 +62,7 @@ OUTPUTS = ("critical", "status", "changes", "growth_rate", "frequency", "damping
 CRITICAL_OUTPUTS = ("critical", "status", "changes")
 DEFAULT_OUTPUTS = ("growth_rate", "frequency", "damping_ratio")
 METHODS = ("auto", "eigenvalues")
+SENSITIVITY_PREFIX = "sensitivity_"  # outputs "sensitivity_<p>": d critical / d p
 
 
 @dataclass(frozen=True, eq=False)
@@ -444,7 +445,7 @@ class _Parser:
             claim(critical.over, "[critical] as over", "critical.over")
         derived = self.order_derived(mdl, expressions, params, [a.name for a in axes], critical)
 
-        outputs = self.parse_outputs(doc, critical)
+        outputs = self.parse_outputs(doc, critical, mdl)
         plot = self.parse_plot(doc, mdl, expressions, params, [a.name for a in axes], critical)
 
         return SweepSpec(
@@ -557,7 +558,7 @@ class _Parser:
             raise self.error("critical", str(exc)) from None
         return CriticalSpec(over, lo, hi, search)
 
-    def parse_outputs(self, doc: Mapping, critical: CriticalSpec | None) -> tuple[str, ...]:
+    def parse_outputs(self, doc: Mapping, critical: CriticalSpec | None, mdl: Model) -> tuple[str, ...]:
         if "outputs" not in doc:
             return CRITICAL_OUTPUTS if critical is not None else DEFAULT_OUTPUTS
         raw = doc["outputs"]
@@ -568,16 +569,29 @@ class _Parser:
         seen: list[str] = []
         for i, name in enumerate(raw):
             name = self.string(name, f"outputs[{i}]")
-            if name not in OUTPUTS:
-                raise self.error("outputs", f"unknown output {name!r}; valid outputs: {', '.join(OUTPUTS)}")
+            if name.startswith(SENSITIVITY_PREFIX):
+                target = name[len(SENSITIVITY_PREFIX):]
+                if target not in mdl.parameter_names:
+                    raise self.error(
+                        "outputs",
+                        f"{name!r}: model {mdl.name!r} has no parameter {target!r}; "
+                        f"valid names: {', '.join(mdl.parameter_names)}",
+                    )
+                if critical is not None and target == critical.over:
+                    raise self.error("outputs", f"{name!r}: cannot differentiate with respect to critical.over")
+            elif name not in OUTPUTS:
+                raise self.error(
+                    "outputs",
+                    f"unknown output {name!r}; valid outputs: {', '.join(OUTPUTS)}, {SENSITIVITY_PREFIX}<parameter>",
+                )
             if name in seen:
                 raise self.error("outputs", f"lists {name!r} twice; list each output once")
             seen.append(name)
-        wants_critical = any(n in CRITICAL_OUTPUTS + ("hopf",) for n in seen)
-        if wants_critical and critical is None:
+        needs = [n for n in seen if n in CRITICAL_OUTPUTS + ("hopf",) or n.startswith(SENSITIVITY_PREFIX)]
+        if needs and critical is None:
             raise self.error(
                 "outputs",
-                f"{[n for n in seen if n in CRITICAL_OUTPUTS + ('hopf',)][0]!r} needs a [critical] table "
+                f"{needs[0]!r} needs a [critical] table "
                 '(e.g. [critical] over = "Omega", lo = 1e-2, hi = 1e4); add one or remove it from outputs',
             )
         if critical is not None and "critical" not in seen:
