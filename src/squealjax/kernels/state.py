@@ -6,6 +6,7 @@ Batch dimensions lead; matrix dimensions trail.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 #: Multiple of the rounding level below which a positive ``Re(lambda)`` is taken
@@ -19,8 +20,10 @@ import jax.numpy as jnp
 #: and the tolerance keeps Hoffmann's critical mu within 1e-10 of its closed
 #: form; for von Wagner's model (``||B|| ~ 1.1e4`` while ``||A||_inf ~ 1.2e8``,
 #: ``kappa ~ 1``) it is ``~2.4e-9 1/s`` and moves the damped flutter boundary by
-#: ~3e-9 relative (tests pin both). The unbalanced ``1000 eps ||A||_inf`` would
-#: be ~2.6e-5 1/s there and move the critical speed by ~3e-5 relative; without
+#: tol / (d max Re / d Omega): ~3e-9 relative at the paper's defaults, up to
+#: ~1e-7 where max Re(lambda) crosses zero slowly (tests pin both). The
+#: unbalanced ``1000 eps ||A||_inf`` would be ~2.6e-5 1/s there and move the
+#: critical speed by ~3e-5 relative (the rule before this change); without
 #: ``kappa_i`` the balanced tolerance would misplace Hoffmann's coalescence by
 #: ~2e-7 relative.
 STABILITY_TOLERANCE_FACTOR = 1000.0
@@ -125,8 +128,6 @@ def stability_margin(A: jnp.ndarray) -> jnp.ndarray:
     The cap is the rounding level of a double (defective) eigenvalue, so any
     growth rate above it is always reported.
     """
-    import jax
-
     B, norm = _balanced(A)
     lam, left, right = jax.lax.linalg.eig(B, compute_left_eigenvectors=True, compute_right_eigenvectors=True)
     overlap = jnp.abs(jnp.sum(jnp.conj(left) * right, axis=-2))

@@ -141,7 +141,7 @@ class Model:
         label = what or f"parameter {name!r} of model {self.name!r}"
         if not np.all(np.isfinite(value)):
             bad = value[~np.isfinite(value)].flat[0] if value.ndim else value
-            raise ParameterError(f"{label} must be finite, got {bad!r}")
+            raise ParameterError(f"{label} must be finite, got {float(bad)!r}")
         inside = p.contains(value)
         if not np.all(inside):
             bad = value[~inside].flat[0] if value.ndim else value

@@ -35,7 +35,7 @@ def _matrices(p):
     k11, k12, k21, k22 = stiffness_entries(p)
     m = p["m"]
     M = matrix([[m, 0.0], [0.0, m]])
-    D = matrix([[0.0, 0.0], [0.0, 0.0]]) * m  # broadcast like the others
+    D = jnp.zeros_like(M)  # undamped; batch shape like M (a (2, 2) zero matrix * m does not broadcast)
     K = matrix([[k11, k12 - p["mu"] * p["k3"]], [k21, k22]])
     return M, D, K
 

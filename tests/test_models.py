@@ -1,0 +1,137 @@
+"""The five built-in models: registry, parameters, defaults, and their M, D, K
+against matrices built by hand from MODELS.md (tests/references.py)."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import references as R
+import squealjax as sj
+
+MODELS = list(R.PARAMETER_NAMES)
+
+
+def test_registry_holds_the_five_models():
+    names = {m.name for m in sj.models()}
+    assert set(MODELS) <= names
+    for name in MODELS:
+        mdl = sj.model(name)
+        assert mdl.name == name and mdl.ndof == 2
+        assert sj.model(mdl) is mdl
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_parameter_names(name):
+    assert sj.model(name).parameter_names == R.PARAMETER_NAMES[name]
+    defaults = sj.model(name).defaults
+    assert list(defaults) == list(R.PARAMETER_NAMES[name])
+    assert all(isinstance(v, float) and math.isfinite(v) for v in defaults.values())
+    for p in sj.model(name).parameters:
+        assert p.unit and p.description
+
+
+def test_vonwagner_defaults_are_the_papers():
+    assert sj.model("vonwagner").defaults == pytest.approx(R.PAPER_DEFAULTS, rel=1e-15)
+    assert sj.model("vonwagner").parameter("Phi").default_rule == "2*Theta"
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_matrices_match_hand_built(name):
+    """Model.build (the only thing kernels see) vs plain numpy, on random points;
+    identical formulas evaluated in float64, so equal to a few ulp."""
+    rng = np.random.default_rng(1 + MODELS.index(name))
+    params = R.random_params(name, rng, 300)
+    M, D, K = (np.asarray(X) for X in sj.model(name).build({k: jnp.asarray(v) for k, v in params.items()}))
+    Mr, Dr, Kr = R.matrices(name, params)
+    for got, want in ((M, Mr), (D, Dr), (K, Kr)):
+        assert got.shape == want.shape == (300, 2, 2)
+        assert got.dtype == np.float64
+        scale = np.max(np.abs(want), axis=(-2, -1), keepdims=True)
+        assert np.all(np.abs(got - want) <= 1e-14 * scale)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_defaults_match_hand_built(name):
+    """At the defaults (nothing given) the eigenvalues are those of the hand-built matrices."""
+    defaults = sj.model(name).defaults
+    ref = R.eigvals_scipy(R.state_matrix(*R.matrices(name, {}, defaults)))
+    lam = sj.eigenvalues(name)
+    assert R.match_distance(lam, ref) <= 1e-12 * np.abs(ref).max()
+
+
+def test_phi_follows_theta_unless_given():
+    theta = np.array([0.1, 0.2, 0.3])
+    follow = sj.eigenvalues("vonwagner", Theta=theta)
+    explicit = sj.eigenvalues("vonwagner", Theta=theta, Phi=2 * theta)
+    np.testing.assert_allclose(follow, explicit, rtol=1e-14)
+    fixed = sj.eigenvalues("vonwagner", Theta=theta, Phi=0.32)
+    assert not np.allclose(fixed[[0, 2]], follow[[0, 2]], rtol=1e-6)
+    # and in a critical search over Theta
+    crit_follow = sj.critical("vonwagner", "Theta", 0.1, 0.3, Omega=40.0)
+    crit_explicit = sj.critical("vonwagner", "Theta", 0.1, 0.3, Omega=40.0, Phi=0.32)
+    ref_f, _, _ = R.critical(
+        lambda x: R.state_matrix(*R.matrices("vonwagner", {"Theta": x, "Phi": 2 * x, "Omega": 40.0}, R.PAPER_DEFAULTS)),
+        0.1, 0.3, 1, scan_points=400,
+    )
+    ref_e, _, _ = R.critical(
+        lambda x: R.state_matrix(*R.matrices("vonwagner", {"Theta": x, "Phi": 0.32, "Omega": 40.0}, R.PAPER_DEFAULTS)),
+        0.1, 0.3, 1, scan_points=400,
+    )
+    np.testing.assert_allclose(crit_follow, ref_f[0], rtol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(crit_explicit, ref_e[0], rtol=1e-9, equal_nan=True)
+
+
+def test_popp_preload_as_printed_does_not_reduce_to_popp():
+    """MODELS.md: eq. (5) with N0 = 0 differs from eq. (4) in the sign of mu*h*s
+    (K22 differs by 2 c3 mu h s); both are implemented as printed."""
+    p = {k: jnp.asarray(v) for k, v in sj.model("popp").defaults.items()}
+    _, _, K4 = sj.model("popp").build(p)
+    _, _, K5 = sj.model("popp-preload").build({**p, "N0": jnp.asarray(0.0)})
+    d = sj.model("popp").defaults
+    np.testing.assert_allclose(np.asarray(K5 - K4), [[0, 0], [0, 2 * d["c3"] * d["mu"] * d["h"] * d["s"]]], atol=1e-12)
+    assert "sign" in sj.model("popp-preload").notes
+
+
+def test_hoffmann_is_undamped():
+    rng = np.random.default_rng(5)
+    p = R.random_params("hoffmann", rng, 50)
+    _, D, _ = sj.model("hoffmann").build({k: jnp.asarray(v) for k, v in p.items()})
+    assert np.all(np.asarray(D) == 0)
+
+
+# ---------------------------------------------------------------------------
+# API argument names never collide with model parameter names
+# ---------------------------------------------------------------------------
+def _range_for(model, name):
+    """A small valid search range around the default of parameter ``name``."""
+    p = model.parameter(name)
+    d = p.default
+    lo, hi = sorted((0.9 * d, 1.1 * d)) if d != 0 else (0.0, 1.0)
+    lo = max(lo, p.lower) if not p.lower_open else max(lo, p.lower + 1e-12)
+    hi = min(hi, p.upper) if not p.upper_open else min(hi, p.upper - 1e-12)
+    return lo, hi
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_every_parameter_works_as_a_keyword(name):
+    """Every parameter of every model is accepted as a keyword by eigenvalues,
+    is_stable and critical (over another parameter), and its default value gives
+    the reference result at the defaults. (All keywords in one call: each call
+    with a different set of given names would compile anew.)"""
+    mdl = sj.model(name)
+    defaults = mdl.defaults
+    names = mdl.parameter_names
+    A = R.state_matrix(*R.matrices(name, defaults))
+    ref = R.eigvals_scipy(A)
+    assert R.match_distance(sj.eigenvalues(name, **defaults), ref) <= 1e-12 * np.abs(ref).max()
+    assert bool(sj.is_stable(name, **defaults)) == (not R.unstable(A))
+    # critical over two different parameters, so every name is given as a keyword once
+    for over in ("mu" if "mu" in names else "N", names[0]):
+        rest = {k: v for k, v in defaults.items() if k != over}
+        lo, hi = _range_for(mdl, over)
+        res = sj.critical_result(name, over, lo, hi, **rest)
+        value, status, _ = R.model_critical(name, over, lo, hi, {}, defaults)
+        assert res.status == status[0]
+        np.testing.assert_allclose(res.value, value[0], rtol=1e-9, equal_nan=True)
