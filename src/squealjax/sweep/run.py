@@ -152,7 +152,10 @@ def _attributes(spec: SweepSpec) -> dict[str, object]:
         "method": spec.method,
         "chunk_size": spec.chunk_size,
         "tolerances": {
-            "stability_tolerance": f"{state.STABILITY_TOLERANCE_FACTOR:g} * eps * ||A||_inf",
+            "stability_tolerance": (
+                f"Re(lambda_i) > {state.STABILITY_TOLERANCE_FACTOR:g} * kappa_i * eps * ||B||_inf "
+                "(B: block-balanced state matrix, kappa_i: eigenvalue condition number, capped at 1/sqrt(eps))"
+            ),
             "critical_rtol": opts.search.rtol,
             "scan_points": opts.search.scan_points,
             "spacing": opts.search.spacing,
