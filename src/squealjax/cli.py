@@ -381,6 +381,15 @@ def info_command(
         typer.echo(f"  output {n:<14}{rng} {e['units']}{counts}")
     for n in r.derived:
         typer.echo(f"  derived {n}")
+    if "sample" in r.axes and "critical" in r.maps and not r.axes.keys() - {"sample"}:
+        from squealjax.propensity import propensity
+
+        p = propensity(r)
+        typer.echo(f"  scatter: {int(p.n):,} samples; {r.attrs.get('critical', {}).get('over', '')}_crit mean "
+                   f"{float(p.critical_mean):.6g}, std {float(p.critical_std):.4g}, stable on range {float(p.share_stable):.1%}")
+        if p.operating is not None:
+            typer.echo(f"  P(unstable at {p.operating:g}) = {float(p.p_unstable):.4f} "
+                       f"[{float(p.ci_low):.4f}, {float(p.ci_high):.4f}] ({p.confidence:.0%} Wilson interval)")
 
 
 @command("plot")

@@ -41,7 +41,7 @@ def _is_log(values: np.ndarray) -> bool:
     if v.size < 3 or np.any(v <= 0):
         return False
     ratio = v.max() / v.min()
-    if ratio < 20:
+    if ratio < 5:
         return False
     steps = np.diff(np.log(v))
     return bool(np.allclose(steps, steps[0], rtol=1e-6))
@@ -64,7 +64,9 @@ def plot_result(result: SweepResult, out: str | os.PathLike, *, dpi: int = 130) 
     axes = list(result.axes)
     fig, ax = plt.subplots(figsize=(7.0, 5.0), constrained_layout=True)
     try:
-        if len(axes) == 1 and "eigenvalues" in result.maps:
+        if axes and axes[-1] == "sample" and len(axes) in (1, 2):
+            _propensity(result, fig, ax)
+        elif len(axes) == 1 and "eigenvalues" in result.maps:
             _root_locus(result, fig, ax)
         elif len(axes) == 1:
             _curves(result, ax)
@@ -199,3 +201,47 @@ def _contours(result: SweepResult, ax, x: np.ndarray, y: np.ndarray) -> None:
     ax.clabel(cs, fontsize=7, fmt="%.4g")
     ax.plot([], [], "c--", label=str(result.attrs.get("plot_contour_label") or text))
     ax.legend(loc="lower right", fontsize=8)
+
+
+def _propensity(result: SweepResult, fig, ax) -> None:
+    from squealjax.propensity import propensity
+
+    p = propensity(result)
+    crit = result.attrs.get("critical") or {}
+    over, unit = crit.get("over", "critical"), result.units.get("critical", "")
+    if not p.axes:  # one population: histogram of the critical value
+        values = result.maps["critical"][result.done & (result.maps["status"] != 2)]
+        ax.hist(values, bins=60, color="tab:blue", alpha=0.8)
+        ax.set_xlabel(f"{over}_crit ({unit})")
+        ax.set_ylabel("samples")
+        text = [f"n = {int(p.n)}", f"mean {float(p.critical_mean):.5g}, std {float(p.critical_std):.3g} {unit}"]
+        if float(p.share_stable) > 0:
+            text.append(f"{float(p.share_stable):.1%} stable up to {crit.get('hi')}")
+        if p.operating is not None:
+            ax.axvline(p.operating, color="r", lw=1.5)
+            text.append(
+                f"P(unstable at {over} = {p.operating:g}) = {float(p.p_unstable):.3f} "
+                f"[{float(p.ci_low):.3f}, {float(p.ci_high):.3f}] ({p.confidence:.0%})"
+            )
+        ax.text(0.98, 0.97, "\n".join(text), transform=ax.transAxes, ha="right", va="top", fontsize=8,
+                bbox={"facecolor": "white", "alpha": 0.8})
+        ax.set_title(_title(result, f"distribution of {over}_crit under scatter"))
+        return
+    (name,) = p.axes
+    x = p.axes[name]
+    if p.operating is not None:
+        ax.plot(x, p.p_unstable, "-", color="tab:red", label=f"P(unstable at {over} = {p.operating:g} {unit})")
+        ax.fill_between(x, p.ci_low, p.ci_high, color="tab:red", alpha=0.2, label=f"{p.confidence:.0%} interval")
+        ax.set_ylabel("probability of instability")
+        ax.set_ylim(-0.02, 1.02)
+    else:
+        q = p.critical_quantiles
+        ax.plot(x, q[..., 1], "-", label="median")
+        ax.fill_between(x, q[..., 0], q[..., 2], alpha=0.25, label="5 % - 95 %")
+        ax.set_ylabel(f"{over}_crit ({unit})")
+    if _is_log(x):
+        ax.set_xscale("log")
+    ax.set_xlabel(_label(result, name))
+    ax.legend(loc="best")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(_title(result, f"squeal propensity over {name}"))

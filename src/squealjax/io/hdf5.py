@@ -274,6 +274,8 @@ class SweepResult:
         complete: True once every chunk has been written.
         trailing: ``{map name: name of its trailing dimension}`` for maps
             with one more dimension than the grid (``eigenvalues``: ``mode``).
+        samples: ``{sampled parameter: grid-shaped values}`` of a sweep with
+            a ``[sample]`` table (the grid's last axis is ``sample``).
     """
 
     path: Path
@@ -285,6 +287,7 @@ class SweepResult:
     done: np.ndarray
     complete: bool
     trailing: dict[str, str] = field(default_factory=dict)
+    samples: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -299,7 +302,7 @@ class SweepResult:
         return str(self.attrs.get("spec", ""))
 
     def __getitem__(self, name: str) -> np.ndarray:
-        for table in (self.maps, self.derived, self.axes):
+        for table in (self.maps, self.derived, self.samples, self.axes):
             if name in table:
                 return table[name]
         raise KeyError(f"{name!r} is not in {self.path}; it has {sorted(self.maps) + sorted(self.derived)}")
@@ -314,7 +317,7 @@ class SweepResult:
         dims = list(self.axes)
         coords = {n: (n, v, {"units": self.units.get(n, "")}) for n, v in self.axes.items()}
         variables = {}
-        for name, values in {**self.maps, **self.derived}.items():
+        for name, values in {**self.maps, **self.derived, **self.samples}.items():
             extra = [self.trailing.get(name, f"{name}_index")] if values.ndim > len(dims) else []
             variables[name] = (dims + extra, values, {"units": self.units.get(name, "")})
         variables["done"] = (dims, self.done)
@@ -361,14 +364,16 @@ def load(path: str | os.PathLike) -> SweepResult:
             units["eigenvalues"] = units.pop("eigenvalues_re")
             units.pop("eigenvalues_im", None)
             trailing["eigenvalues"] = "mode"
-        if "derived" in f:
-            for name, obj in f["derived"].items():
-                derived[name] = obj[...]
-                units[name] = _decode(obj.attrs.get("units", ""))
+        samples = {}
+        for group, table in (("derived", derived), ("samples", samples)):
+            if group in f:
+                for name, obj in f[group].items():
+                    table[name] = obj[...]
+                    units[name] = _decode(obj.attrs.get("units", ""))
         attrs = {}
         for key, value in f.attrs.items():
             value = _decode(value)
-            if key in ("params", "units", "tolerances", "versions", "critical", "outputs") and isinstance(value, str):
+            if key in ("params", "units", "tolerances", "versions", "critical", "outputs", "sample") and isinstance(value, str):
                 try:
                     value = json.loads(value)
                 except ValueError:
@@ -381,7 +386,7 @@ def load(path: str | os.PathLike) -> SweepResult:
             if flag:
                 done[tuple(slice(int(a), int(b)) for a, b in zip(s, e))] = True
         complete = bool(attrs.get("complete", False)) and bool(flags.all())
-    return SweepResult(path, maps, axes, derived, units, attrs, done, complete, trailing)
+    return SweepResult(path, maps, axes, derived, units, attrs, done, complete, trailing, samples)
 
 
 def _axis_order(f: h5py.File) -> list[str]:

@@ -26,6 +26,7 @@ import numpy as np
 from squealjax._precision import float64
 from squealjax.errors import SpecError
 from squealjax.sweep.expr import Expression
+from squealjax.sweep.sample import SAMPLE_AXIS
 from squealjax.sweep.spec import SweepSpec
 
 
@@ -195,6 +196,8 @@ def _axis_points(spec: SweepSpec, slices: tuple[slice, ...]) -> tuple[dict[str, 
     for i, (axis, piece) in enumerate(zip(spec.axes, pieces, strict=True)):
         view = piece.reshape((1,) * i + (-1,) + (1,) * (len(shape) - i - 1))
         out[axis.name] = np.broadcast_to(view, shape).ravel()  # ravel copies: C-contiguous float64
+    if spec.sample is not None:  # the sampled parameters' values at these sample indices
+        out.update(spec.sample.draw(out[SAMPLE_AXIS].astype(np.int64)))
     return out, shape
 
 
@@ -251,6 +254,18 @@ def check_chunk_values(spec: SweepSpec, values: Mapping[str, np.ndarray]) -> Non
             model bounds, and the bound.
     """
     mdl = spec.model_obj
+    if spec.sample is not None:
+        for dist in spec.sample.distributions:
+            v = np.asarray(values[dist.name])
+            p = mdl.parameter(dist.name)
+            bad = ~(np.isfinite(v) & p.contains(v))
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise SpecError(
+                    f"{spec.source}: sample.distributions.{dist.name}: sample {int(values[SAMPLE_AXIS][k])} is "
+                    f"{dist.name} = {float(v[k]):.10g} {p.unit}, outside its physical range {p.bounds_text()}; "
+                    "narrow the distribution or choose one that stays in range (lognormal, uniform)"
+                )
     for name, expr in spec.derived:
         v = np.asarray(values[name])
         p = mdl.parameter(name)
@@ -275,7 +290,7 @@ def check_grid(spec: SweepSpec) -> None:
     Cheap next to the sweep itself (numpy, a few formulas per point); does
     nothing when there are no derived parameters.
     """
-    if not spec.derived:
+    if not spec.derived and spec.sample is None:
         return
     for chunk in iter_chunks(spec.shape, spec.chunk_size):
         check_chunk_values(spec, chunk_points(spec, chunk))

@@ -33,6 +33,7 @@ from squealjax.onset import FIELDS as HOPF_FIELDS
 from squealjax.onset import MAX_CHANGES, hopf_with
 from squealjax.sensitivity import sensitivity_with
 from squealjax.sweep import grid
+from squealjax.sweep.sample import SAMPLE_AXIS
 from squealjax.sweep.spec import SENSITIVITY_PREFIX, SweepSpec
 
 OUTPUT_UNITS = {"growth_rate": "1/s", "frequency": "Hz", "damping_ratio": "-", "stable": "-"}
@@ -53,6 +54,7 @@ OUTPUT_NAMES = {
     "mechanism": "onset mechanism: 1 mode coupling, 2 negative damping, 0 no crossing, -1 not computed",
     "change_values": "every stability change on the scan (unstable side; NaN padding)",
     "change_directions": "+1 loses stability, -1 regains it, 0 padding",
+    "unstable_at_operating": "1 unstable at [sample] operating value of critical.over, 0 stable, -1 not computed",
 }
 
 
@@ -130,7 +132,13 @@ def layout_for(spec: SweepSpec) -> Layout:
             datasets.append(Dataset(out, "f8", np.nan, OUTPUT_UNITS[out], OUTPUT_NAMES[out]))
     for name, _ in spec.derived:
         datasets.append(Dataset(name, "f8", np.nan, model.parameter(name).unit, f"derived {name}", group="derived"))
-    axes = [(a.name, a.values, model.parameter(a.name).unit) for a in spec.axes]
+    if spec.sample is not None:
+        for dist in spec.sample.distributions:
+            datasets.append(Dataset(dist.name, "f8", np.nan, model.parameter(dist.name).unit,
+                                    f"sampled {dist.name} ({dist.kind})", group="samples"))
+        if spec.sample.operating is not None:
+            datasets.append(Dataset("unstable_at_operating", "i1", -1, "-", OUTPUT_NAMES["unstable_at_operating"]))
+    axes = [(a.name, a.values, "-" if a.name == SAMPLE_AXIS else model.parameter(a.name).unit) for a in spec.axes]
     return Layout(axes, datasets, start, stop, _attributes(spec), spec.digest, trailing_axes)
 
 
@@ -165,6 +173,8 @@ def _attributes(spec: SweepSpec) -> dict[str, object]:
     }
     if spec.critical:
         attrs["critical"] = {"over": spec.critical.over, "lo": spec.critical.lo, "hi": spec.critical.hi}
+    if spec.sample is not None:
+        attrs["sample"] = spec.sample.as_dict()
     if spec.plot.contours is not None:
         attrs["plot_contours"] = spec.plot.contours.text
         attrs["plot_contour_label"] = spec.plot.contour_label or spec.plot.contours.text
@@ -181,7 +191,8 @@ def compute_chunk(spec: SweepSpec, opts: Options, values: dict[str, np.ndarray],
     chunk uses one compiled shape. Returns ``{dataset path: array of shape}``.
     """
     n = len(next(iter(values.values())))
-    point = grid.pad_points(values, opts.chunk_size)
+    names = set(spec.model_obj.parameter_names)
+    point = grid.pad_points({k: v for k, v in values.items() if k in names}, opts.chunk_size)
     params = {**{k: np.float64(v) for k, v in spec.params.items()}, **point}
     out: dict[str, np.ndarray] = {}
 
@@ -220,6 +231,12 @@ def compute_chunk(spec: SweepSpec, opts: Options, values: dict[str, np.ndarray],
                 put(name, getattr(ls, name))
     for name, _ in spec.derived:
         put(f"derived/{name}", values[name])
+    if spec.sample is not None:
+        for name in spec.sample.names:
+            put(f"samples/{name}", values[name])
+        if spec.sample.operating is not None:
+            at = {**params, spec.critical.over: np.float64(spec.sample.operating)}
+            put("unstable_at_operating", (~opts.is_stable(spec.model, **at)).astype(np.int8))
     return out
 
 

@@ -31,6 +31,8 @@ from squealjax.models import Model
 from squealjax.models import model as lookup_model
 from squealjax.models import models as all_models
 from squealjax.sweep.expr import Expression
+from squealjax.sweep.sample import KINDS as SAMPLE_KINDS
+from squealjax.sweep.sample import SAMPLE_AXIS, Distribution, SampleSpec
 
 #: Points per compiled chunk when the file does not say.
 DEFAULT_CHUNK_SIZE = 65536
@@ -51,7 +53,9 @@ TOP_KEYS = (
     "derived",
     "critical",
     "plot",
+    "sample",
 )
+SAMPLE_KEYS = ("n", "seed", "operating", "confidence", "distributions")
 RANGE_AXIS_KEYS = ("start", "stop", "num", "scale")
 AXIS_KEYS = (*RANGE_AXIS_KEYS, "values")
 AXIS_SCALES = ("linear", "log")
@@ -134,6 +138,9 @@ class SweepSpec:
         plot: figure hints.
         text: the TOML text as read.
         source: where it came from (a path, or ``"<string>"``).
+        sample: the ``[sample]`` table (scatter), or None. With it, the grid's
+            innermost axis is ``sample`` (the sample index) and the sampled
+            parameters take a value per index.
     """
 
     model: str
@@ -149,6 +156,7 @@ class SweepSpec:
     plot: PlotSpec = field(default_factory=PlotSpec)
     text: str = ""
     source: str = "<string>"
+    sample: SampleSpec | None = None
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -218,6 +226,7 @@ class SweepSpec:
             "outputs": list(self.outputs),
             "method": self.method,
             "chunk_size": self.chunk_size,
+            "sample": self.sample.as_dict() if self.sample is not None else None,
         }
 
     @cached_property
@@ -422,7 +431,8 @@ class _Parser:
 
         axes = []
         raw_axes = self.table(doc.get("axes", {}), "axes", None)
-        if not raw_axes:
+        sample = self.parse_sample(doc, mdl, claim, critical)
+        if not raw_axes and sample is None:
             raise self.error(
                 "axes",
                 "a sweep needs at least one axis; add e.g. [axes] mu = { start = 0.1, stop = 1.0, num = 100 }",
@@ -432,6 +442,13 @@ class _Parser:
             self.parameter(mdl, name, key)
             claim(name, "[axes]", key)
             axes.append(self.parse_axis(mdl, name, raw, key))
+        if sample is not None:
+            if SAMPLE_AXIS in raw_axes:
+                raise self.error(f"axes.{SAMPLE_AXIS}", f"{SAMPLE_AXIS!r} is the axis of [sample]; rename the axis")
+            values = np.arange(sample.n, dtype=np.float64)
+            values.setflags(write=False)
+            axes.append(Axis(SAMPLE_AXIS, values, "index"))
+        varying_names = [a.name for a in axes] + (list(sample.names) if sample else [])
 
         raw_derived = self.table(doc.get("derived", {}), "derived", None)
         expressions: dict[str, Expression] = {}
@@ -443,10 +460,10 @@ class _Parser:
             expressions[name] = self.expression(raw, key, names)
         if critical is not None:
             claim(critical.over, "[critical] as over", "critical.over")
-        derived = self.order_derived(mdl, expressions, params, [a.name for a in axes], critical)
+        derived = self.order_derived(mdl, expressions, params, varying_names, critical)
 
         outputs = self.parse_outputs(doc, critical, mdl)
-        plot = self.parse_plot(doc, mdl, expressions, params, [a.name for a in axes], critical)
+        plot = self.parse_plot(doc, mdl, expressions, params, varying_names, critical)
 
         return SweepSpec(
             model=model_name,
@@ -460,6 +477,7 @@ class _Parser:
             title=title,
             description=description,
             plot=plot,
+            sample=sample,
             text=self.text,
             source=self.source,
         )
@@ -524,6 +542,62 @@ class _Parser:
         values = np.ascontiguousarray(values, dtype=np.float64)
         values.setflags(write=False)
         return Axis(name, values, scale)
+
+    def parse_sample(self, doc: Mapping, mdl: Model, claim, critical) -> SampleSpec | None:
+        if "sample" not in doc:
+            return None
+        raw = self.table(doc["sample"], "sample", SAMPLE_KEYS)
+        if "n" not in raw:
+            raise self.error("sample.n", "missing; give the number of samples, e.g. n = 10000")
+        n = self.integer(raw["n"], "sample.n", 1)
+        if n > 2**32:
+            raise self.error("sample.n", f"must be at most 2**32, got {n}")
+        seed = self.integer(raw.get("seed", 0), "sample.seed", 0)
+        operating = None
+        if "operating" in raw:
+            if critical is None:
+                raise self.error(
+                    "sample.operating", "is a value of critical.over, so it needs a [critical] table; add one"
+                )
+            operating = self.number(raw["operating"], "sample.operating")
+            self.check_value(mdl, critical.over, np.asarray(operating), "sample.operating")
+        confidence = self.number(raw.get("confidence", 0.95), "sample.confidence")
+        if not 0 < confidence < 1:
+            raise self.error("sample.confidence", f"must be in (0, 1), got {confidence!r}")
+        dists = self.table(raw.get("distributions", {}), "sample.distributions", None)
+        if not dists:
+            raise self.error(
+                "sample.distributions",
+                'is empty; add e.g. [sample.distributions] mu = { dist = "normal", mean = 0.6, std = 0.03 }',
+            )
+        out = []
+        for name, spec in dists.items():
+            key = f"sample.distributions.{name}"
+            self.parameter(mdl, name, key)
+            claim(name, "[sample.distributions]", key)
+            if critical is not None and name == critical.over:
+                raise self.error(key, f"{name!r} is searched over (critical.over); it cannot also be sampled")
+            table = self.table(spec, key, None)
+            kind = self.string(table.get("dist", ""), f"{key}.dist")
+            if kind not in SAMPLE_KINDS:
+                raise self.error(f"{key}.dist", f"unknown distribution {kind!r}; valid: {', '.join(SAMPLE_KINDS)}")
+            first, second = SAMPLE_KINDS[kind]
+            self.known_keys(table, key, ("dist", first, second))
+            for k in (first, second):
+                if k not in table:
+                    raise self.error(f"{key}.{k}", f"missing; a {kind} distribution needs {first} and {second}")
+            a = self.number(table[first], f"{key}.{first}")
+            b = self.number(table[second], f"{key}.{second}")
+            if kind == "uniform" and not a < b:
+                raise self.error(key, f"low must be less than high, got low = {a!r} >= high = {b!r}")
+            if kind != "uniform" and not b > 0:
+                raise self.error(f"{key}.std", f"the scatter must be positive, got std = {b!r}")
+            if kind == "lognormal" and not a > 0:
+                raise self.error(f"{key}.mean", f"a lognormal mean must be positive, got {a!r}")
+            if kind == "uniform":
+                self.check_value(mdl, name, np.asarray([a, b]), key)
+            out.append(Distribution(name, kind, a, b))
+        return SampleSpec(n, seed, tuple(out), operating, confidence)
 
     def parse_critical(self, doc: Mapping, mdl: Model) -> CriticalSpec | None:
         if "critical" not in doc:
