@@ -99,3 +99,16 @@ def test_malformed_sweep_file_names_the_key(tmp_path):
     res = invoke("sweep", str(spec), "-o", str(tmp_path / "x.h5"))
     assert res.exit_code == 1 and "axes.k.num" in res.output
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_verify_command(tmp_path):
+    res = invoke("verify", "shin", "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.output)
+    assert data["agrees"] and data["simulated"]["growth_rate"] < 0
+    assert abs(data["simulated"]["growth_rate"] / data["predicted"]["growth_rate"] - 1) < 1e-2
+    res = invoke("verify", "shin", "--set", "alpha=0.0025", "-o", str(tmp_path / "v.png"))
+    assert res.exit_code == 0 and "grows: unstable" in res.output
+    assert (tmp_path / "v.png").stat().st_size > 10_000
+    res = invoke("verify", "shin", "--over", "alpha")
+    assert res.exit_code == 1 and "--over and --at go together" in res.output

@@ -190,3 +190,16 @@ def test_resume_completes_a_partial_file_identically(map_file, tmp_path):
     assert a.complete
     for name in ("critical", "status", "growth_rate", "frequency", "damping_ratio", "stable", "changes"):
         np.testing.assert_array_equal(a.maps[name], b.maps[name])
+
+
+def test_root_locus_file_stores_continuous_branches(tmp_path):
+    from squealjax.branches import track
+
+    spec = parse_spec(SPEC_LOCUS)
+    r = load(run_sweep(spec, tmp_path / "locus.h5"))
+    order = r.maps["branch_order"]
+    assert order.shape == (23, 4) and order.min() >= 0
+    np.testing.assert_array_equal(order, track(r.maps["eigenvalues"], r.axes["Omega"]))
+    tracked = np.take_along_axis(r.maps["eigenvalues"], order.astype(int), axis=1)
+    jumps = np.abs(np.diff(tracked, axis=0)).max()
+    assert jumps < 0.1 * np.abs(tracked).max()

@@ -8,6 +8,9 @@ Hochlenert & Hagedorn (J. Sound Vib. 302, 2007) with float64 JAX kernels.
 """
 
 from squealjax import _precision  # noqa: F401  (first: float64 before any array exists)
+
+__version__ = "0.1.0"
+
 from squealjax.analysis import (
     CriticalResult,
     LeastStable,
@@ -22,10 +25,32 @@ from squealjax.analysis import (
 )
 from squealjax.errors import ParameterError, ResultFileError, SpecError, SquealjaxError, UnknownModelError
 from squealjax.models import Model, Parameter, matrix, model, models, register, unregister
-
-__version__ = "0.1.0"
+from squealjax.onset import HopfRecord, Mechanism, hopf
+from squealjax.sensitivity import Sensitivity, sensitivity
+from squealjax.io.hdf5 import SweepResult, load
+from squealjax.sweep.spec import load_spec, parse_spec
+from squealjax.sweep.run import run_sweep
+from squealjax.propensity import Propensity, propensity
+from squealjax.branches import Branches, branches
+from squealjax.verify import VerifyResult, verify
 
 __all__ = [
+    "Branches",
+    "HopfRecord",
+    "Mechanism",
+    "Propensity",
+    "Sensitivity",
+    "SweepResult",
+    "VerifyResult",
+    "branches",
+    "hopf",
+    "load",
+    "load_spec",
+    "parse_spec",
+    "propensity",
+    "run_sweep",
+    "sensitivity",
+    "verify",
     "CriticalResult",
     "LeastStable",
     "Model",

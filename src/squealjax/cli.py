@@ -239,6 +239,54 @@ def sensitivity_command(
         typer.echo(f"  d {over}_crit / d {p:<6} = {v: .8g} ({mdl.parameter(over).unit}) per ({mdl.parameter(p).unit})")
 
 
+@command("verify")
+def verify_command(
+    model: Annotated[str, typer.Argument(help="Model name (see `squealjax models`).")],
+    set_: SetOption = None,
+    over: Annotated[Optional[str], typer.Option("--over", help="Parameter to set with --at (e.g. Omega).")] = None,
+    at: Annotated[Optional[float], typer.Option("--at", help="Value of --over (its unit).")] = None,
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="Plot the response to this PNG.")] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Check the eigenvalue prediction in the time domain.
+
+    Integrates M q'' + D q' + K q = 0 from a small perturbation (implicit
+    Gauss-Legendre Runge-Kutta of order 6, no numerical damping), measures the
+    envelope growth rate and the dominant frequency of the response, and
+    prints them beside the least-stable eigenvalue. Just below a critical
+    value the response decays; just above it grows at the predicted rate.
+    """
+    from squealjax.verify import plot_response, verify
+
+    params = parse_assignments(set_)
+    if (over is None) != (at is None):
+        from squealjax.errors import ParameterError
+
+        raise ParameterError("--over and --at go together: give both (e.g. --over Omega --at 31) or neither")
+    r = verify(model, over=over, at=at, **params)
+    sim = r.simulation
+    if output is not None:
+        plot_response(sim, output, measurement=r.simulated)
+    data = {
+        "model": model, "params": params, "over": over, "at": at,
+        "simulated": {"growth_rate": r.simulated.growth_rate, "frequency_hz": r.simulated.frequency},
+        "predicted": {"growth_rate": r.predicted_growth_rate, "frequency_hz": r.predicted_frequency},
+        "growth_error": r.growth_error, "frequency_error": r.frequency_error, "agrees": bool(r.agrees()),
+        "steps": int(sim.n_steps), "dt": float(sim.dt), "t_end": float(sim.t_end), "method": sim.method,
+    }
+    if as_json:
+        typer.echo(json.dumps(data, default=float))
+        return
+    typer.echo(f"{'':<12}{'growth rate (1/s)':>20}{'frequency (Hz)':>18}")
+    typer.echo(f"{'simulated':<12}{r.simulated.growth_rate:>20.8g}{r.simulated.frequency:>18.8g}")
+    typer.echo(f"{'eigenvalue':<12}{r.predicted_growth_rate:>20.8g}{r.predicted_frequency:>18.8g}")
+    typer.echo(f"{sim.n_steps:,} steps of {sim.dt:.3g} s ({sim.method}), t_end = {sim.t_end:.4g} s; "
+               f"{'the simulation confirms the prediction' if r.agrees() else 'DISAGREES with the prediction'}")
+    typer.echo("response " + ("grows: unstable (squeal)" if r.simulated.growth_rate > 0 else "decays: stable"))
+    if output is not None:
+        typer.echo(f"wrote {output}")
+
+
 # -- sweeps -----------------------------------------------------------------
 SpecArg = Annotated[Path, typer.Argument(help="Sweep file (TOML), e.g. sweeps/fig10_pad_stiffness.toml.")]
 QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]

@@ -83,6 +83,15 @@ def plot_result(result: SweepResult, out: str | os.PathLike, *, dpi: int = 130) 
     return out
 
 
+def branches_of(result: SweepResult):
+    """Tracked root-locus branches of a 1-D eigenvalue sweep (points done only)."""
+    from squealjax.branches import from_eigenvalues
+
+    (name,) = result.axes
+    d = result.done
+    return from_eigenvalues(result.maps["eigenvalues"][d], result.axes[name][d], model=result.model, over=name)
+
+
 def _root_locus(result: SweepResult, fig, ax) -> None:
     (name,) = result.axes
     x = result.axes[name]

@@ -50,7 +50,8 @@ def reproduce(
     """
     import squealjax as sj
     from squealjax.io.hdf5 import load
-    from squealjax.plot import plot_result
+    from squealjax.branches import plot_branches
+    from squealjax.plot import branches_of, plot_result
     from squealjax.sweep.spec import load_spec
 
     directory = find_sweeps_dir(sweeps_dir)
@@ -65,6 +66,8 @@ def reproduce(
             runner(spec, h5)
         results[name] = load(h5)
         plot_result(results[name], out / f"{name}.png")
+        if "eigenvalues" in results[name].maps:  # mode identities and a Campbell diagram
+            plot_branches(branches_of(results[name]), out / f"{name}_branches.png")
 
     head: dict[str, float] = {}
     head["Omega_crit at the paper's parameters (rad/s)"] = float(sj.critical("vonwagner", "Omega", 1e-2, 1e4))

@@ -240,6 +240,18 @@ class ResultWriter:
             raise ResultFileError(f"cannot write chunk {index} to {self.path}: {exc} (disk full?)") from exc
         self.chunk_done[index] = True
 
+    def read(self, name: str) -> np.ndarray:
+        """The whole dataset ``name`` as written so far."""
+        return self._file[name][...]
+
+    def write_whole(self, name: str, values: np.ndarray) -> None:
+        """Write a whole dataset (e.g. computed from the complete grid), then flush."""
+        try:
+            self._file[name][...] = values
+            self._file.flush()
+        except OSError as exc:
+            raise ResultFileError(f"cannot write {name} to {self.path}: {exc} (disk full?)") from exc
+
     def finish(self) -> None:
         """Mark the file complete (only when every chunk is done)."""
         if self.chunk_done.all():

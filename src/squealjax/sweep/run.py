@@ -54,6 +54,8 @@ OUTPUT_NAMES = {
     "mechanism": "onset mechanism: 1 mode coupling, 2 negative damping, 0 no crossing, -1 not computed",
     "change_values": "every stability change on the scan (unstable side; NaN padding)",
     "change_directions": "+1 loses stability, -1 regains it, 0 padding",
+    "branch_order": "root-locus branches: take_along_axis(eigenvalues, branch_order, -1) keeps each mode in one "
+    "column along the axis (-1 until the sweep is complete)",
     "unstable_at_operating": "1 unstable at [sample] operating value of critical.over, 0 stable, -1 not computed",
 }
 
@@ -106,6 +108,9 @@ def layout_for(spec: SweepSpec) -> Layout:
                 Dataset("eigenvalues_re", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_re"], (n,), trailing_axis="mode"),
                 Dataset("eigenvalues_im", "f8", np.nan, "1/s", OUTPUT_NAMES["eigenvalues_im"], (n,), trailing_axis="mode"),
             ]
+            if len(spec.axes) == 1:
+                datasets.append(Dataset("branch_order", "i1", -1, "-", OUTPUT_NAMES["branch_order"], (n,),
+                                        trailing_axis="mode"))
         elif out in ("status", "changes"):
             continue  # written with "critical"
         elif out.startswith(SENSITIVITY_PREFIX):
@@ -309,10 +314,21 @@ def run_sweep(
                     f"interrupted: {done_chunks} of {len(chunks)} chunks are in {out}; "
                     "finish it with the same command and --resume"
                 ) from None
+        if writer.chunk_done.all() and "eigenvalues" in spec.outputs and len(spec.axes) == 1:
+            writer.write_whole("branch_order", _branch_order(writer, spec))
         writer.finish()
     finally:
         writer.close()
     return out
+
+
+def _branch_order(writer: ResultWriter, spec: SweepSpec) -> np.ndarray:
+    """Mode identities along a 1-D eigenvalue sweep (needs the whole axis, so
+    it is computed once every chunk is written)."""
+    from squealjax.branches import track
+
+    lam = writer.read("eigenvalues_re") + 1j * writer.read("eigenvalues_im")
+    return track(lam, spec.axes[0].values).astype(np.int8)
 
 
 @dataclass(frozen=True)
