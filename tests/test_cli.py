@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -112,3 +113,15 @@ def test_verify_command(tmp_path):
     assert (tmp_path / "v.png").stat().st_size > 10_000
     res = invoke("verify", "shin", "--over", "alpha")
     assert res.exit_code == 1 and "--over and --at go together" in res.output
+
+
+def test_optimize_command(tmp_path):
+    out = tmp_path / "path.h5"
+    problem = str(Path(__file__).resolve().parents[1] / "sweeps" / "optimize_fig12.toml")
+    res = invoke("optimize", problem, "-o", str(out), "--json")
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.output)
+    assert 0.05 < data["optimum"]["r"] < 0.3
+    assert out.exists()
+    res = invoke("optimize", problem, "-o", str(out))
+    assert res.exit_code == 1 and "exists" in res.output

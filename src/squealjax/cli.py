@@ -287,6 +287,32 @@ def verify_command(
         typer.echo(f"wrote {output}")
 
 
+@command("optimize")
+def optimize_command(
+    spec_path: Annotated[Path, typer.Argument(help="Optimisation problem (TOML), e.g. sweeps/optimize_fig12.toml.")],
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="Write the optimisation path (HDF5).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing --output file.")] = False,
+    as_json: JsonOption = False,
+) -> None:
+    """Maximise or minimise the critical value (or the margin to an operating
+    value) over design parameters within bounds, with equality constraints.
+
+    Uses exact gradients (implicit function theorem + autodiff) with SciPy's
+    SLSQP from several starts; prints the optimum, the active bounds and the
+    improvement over the start. Needs: pip install 'squealjax[optimize]'.
+    See docs/optimize.md.
+    """
+    from squealjax.optimize import load_problem, main_text, solve, write_path
+
+    problem = load_problem(spec_path)
+    result = solve(problem)
+    if output is not None:
+        write_path(result, output, force=force)
+    typer.echo(json.dumps(result.to_dict()) if as_json else main_text(result))
+    if output is not None and not as_json:
+        typer.echo(f"wrote {output}")
+
+
 # -- sweeps -----------------------------------------------------------------
 SpecArg = Annotated[Path, typer.Argument(help="Sweep file (TOML), e.g. sweeps/fig10_pad_stiffness.toml.")]
 QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
