@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import squealjax as sj
-from squealjax import branches as sb
+from squealjax import rootlocus as sb
 
 HOFFMANN_MU = np.linspace(0.0, 0.6, 61)
 VONWAGNER_OMEGA = np.geomspace(5.0, 100.0, 60)

@@ -9,7 +9,7 @@ import pytest
 import squealjax as sj
 from squealjax.errors import SpecError
 from squealjax.io.hdf5 import load
-from squealjax.propensity import propensity
+from squealjax.scatter import propensity
 from squealjax.sweep import grid
 from squealjax.sweep.run import run_sweep
 from squealjax.sweep.spec import parse_spec

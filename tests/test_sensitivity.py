@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 import squealjax as sj
 from squealjax.cli import app
-from squealjax.sensitivity import sensitivity
+from squealjax.derivatives import sensitivity
 
 # (model, over, lo, hi, parameters varied at random (relative scatter 20 %), wrt)
 CASES = [

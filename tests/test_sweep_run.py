@@ -193,7 +193,7 @@ def test_resume_completes_a_partial_file_identically(map_file, tmp_path):
 
 
 def test_root_locus_file_stores_continuous_branches(tmp_path):
-    from squealjax.branches import track
+    from squealjax.rootlocus import track
 
     spec = parse_spec(SPEC_LOCUS)
     r = load(run_sweep(spec, tmp_path / "locus.h5"))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import squealjax as sj
-from squealjax import verify as sv
+from squealjax import timedomain as sv
 
 GROWTH_RTOL = 1e-2
 FREQUENCY_RTOL = 5e-3

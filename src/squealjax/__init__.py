@@ -26,13 +26,13 @@ from squealjax.analysis import (
 from squealjax.errors import ParameterError, ResultFileError, SpecError, SquealjaxError, UnknownModelError
 from squealjax.models import Model, Parameter, matrix, model, models, register, unregister
 from squealjax.onset import HopfRecord, Mechanism, hopf
-from squealjax.sensitivity import Sensitivity, sensitivity
+from squealjax.derivatives import Sensitivity, sensitivity
 from squealjax.io.hdf5 import SweepResult, load
 from squealjax.sweep.spec import load_spec, parse_spec
 from squealjax.sweep.run import run_sweep
-from squealjax.propensity import Propensity, propensity
-from squealjax.branches import Branches, branches
-from squealjax.verify import VerifyResult, verify
+from squealjax.scatter import Propensity, propensity
+from squealjax.rootlocus import Branches, branches
+from squealjax.timedomain import VerifyResult, verify
 
 __all__ = [
     "Branches",

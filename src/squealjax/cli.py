@@ -218,7 +218,7 @@ def sensitivity_command(
     finite differences. Units: unit of --over per unit of each --wrt.
     """
     import squealjax as sj
-    from squealjax.sensitivity import sensitivity_with
+    from squealjax.derivatives import sensitivity_with
 
     params = parse_assignments(set_)
     res = sensitivity_with(sj.Options(), model, over, lo, hi, wrt, params)
@@ -256,7 +256,7 @@ def verify_command(
     prints them beside the least-stable eigenvalue. Just below a critical
     value the response decays; just above it grows at the predicted rate.
     """
-    from squealjax.verify import plot_response, verify
+    from squealjax.timedomain import plot_response, verify
 
     params = parse_assignments(set_)
     if (over is None) != (at is None):
@@ -316,6 +316,18 @@ def optimize_command(
 # -- sweeps -----------------------------------------------------------------
 SpecArg = Annotated[Path, typer.Argument(help="Sweep file (TOML), e.g. sweeps/fig10_pad_stiffness.toml.")]
 QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
+SchedulerOption = Annotated[
+    Optional[str],
+    typer.Option("--scheduler", metavar="tcp://HOST:8786",
+                 help="Compute the chunks on the Dask cluster with this scheduler; this process writes the file. "
+                      "Needs pip install 'squealjax[distributed]'; see docs/distributed.md."),
+]
+WorkersOption = Annotated[
+    Optional[int],
+    typer.Option("--workers", metavar="N",
+                 help="Compute the chunks on a local Dask cluster of N worker processes (1 thread each). "
+                      "Needs pip install 'squealjax[distributed]'."),
+]
 
 
 class _ProgressBar:
@@ -351,11 +363,12 @@ class _ProgressBar:
         self._bar.update(self._task, completed=p.points_done, rate=f"{p.points_done / elapsed:,.0f}/s")
 
 
-def _run_one(spec, out: Path, *, resume: bool, force: bool, quiet: bool) -> None:
+def _run_one(spec, out: Path, *, resume: bool, force: bool, quiet: bool,
+             scheduler: str | None = None, workers: int | None = None) -> None:
     from squealjax.sweep.run import run_sweep
 
     with _ProgressBar(spec.size, out.name, quiet) as bar:
-        run_sweep(spec, out, resume=resume, force=force, progress=bar)
+        run_sweep(spec, out, resume=resume, force=force, progress=bar, scheduler=scheduler, workers=workers)
 
 
 @command("sweep")
@@ -365,20 +378,28 @@ def sweep_command(
     resume: Annotated[bool, typer.Option("--resume", help="Finish a partly written file of the same spec.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output file.")] = False,
     quiet: QuietOption = False,
+    scheduler: SchedulerOption = None,
+    workers: WorkersOption = None,
 ) -> None:
     """Evaluate a sweep file chunk by chunk and stream the maps to HDF5.
 
     Each chunk is written and flushed as soon as it is computed, so an
     interrupted sweep (Ctrl-C, kill -9) leaves a readable file; rerun the same
     command with --resume to finish it. An existing output is never
-    overwritten unless --force is given.
+    overwritten unless --force is given. With --scheduler or --workers the
+    chunks are Dask tasks and this process is still the only writer.
     """
     from squealjax.sweep.run import SweepInterrupted
     from squealjax.sweep.spec import load_spec
 
+    if scheduler is not None or workers is not None:
+        from squealjax.sweep.distributed import _check_cluster_args, _import_distributed
+
+        _check_cluster_args(scheduler, workers)
+        _import_distributed()  # before parsing: the install hint comes first
     spec = load_spec(spec_path)
     try:
-        _run_one(spec, output, resume=resume, force=force, quiet=quiet)
+        _run_one(spec, output, resume=resume, force=force, quiet=quiet, scheduler=scheduler, workers=workers)
     except SweepInterrupted as exc:
         typer.echo(str(exc), err=True)
         raise typer.Exit(130) from None
@@ -390,19 +411,34 @@ def plan_command(
     spec_path: SpecArg,
     calibrate: Annotated[bool, typer.Option(help="Time one chunk to estimate the run time.")] = True,
     as_json: JsonOption = False,
+    scheduler: SchedulerOption = None,
+    workers: WorkersOption = None,
 ) -> None:
     """Size a sweep without running it: points, chunks, file size and time.
 
     The time estimate comes from computing one chunk (twice: compile, then
-    steady state); nothing is written.
+    steady state); nothing is written. With --scheduler the chunk is timed on
+    a worker of that cluster and the time is spread over its worker threads;
+    with --workers N (no cluster is started) over N local workers.
     """
     from squealjax.sweep.run import describe_seconds, plan
     from squealjax.sweep.spec import load_spec
 
-    spec = load_spec(spec_path)
-    p = plan(spec, calibrate=calibrate)
+    cluster = None
+    if scheduler is not None or workers is not None:
+        from squealjax.sweep.distributed import _check_cluster_args, _import_distributed, plan_distributed
+
+        _check_cluster_args(scheduler, workers)
+        _import_distributed()
+        spec = load_spec(spec_path)
+        cluster = plan_distributed(spec, scheduler=scheduler, workers=workers, calibrate=calibrate)
+        p = cluster.plan
+    else:
+        spec = load_spec(spec_path)
+        p = plan(spec, calibrate=calibrate)
     if as_json:
-        typer.echo(json.dumps({"spec": str(spec_path), "shape": list(spec.shape), **p.as_dict()}))
+        extra = cluster.as_dict() if cluster else {"tasks": p.chunks, "cluster": None}
+        typer.echo(json.dumps({"spec": str(spec_path), "shape": list(spec.shape), **p.as_dict(), **extra}))
         return
     shape = " x ".join(f"{a.name}[{len(a.values)}]" for a in spec.axes)
     typer.echo(f"sweep      {spec_path}  (model {spec.model})")
@@ -410,9 +446,24 @@ def plan_command(
     typer.echo(f"chunks     {p.chunks:,} of {p.chunk_size:,} points")
     typer.echo(f"outputs    {', '.join(spec.outputs)}")
     typer.echo(f"file size  {p.bytes_uncompressed / 1e6:,.1f} MB uncompressed (gzip makes smooth maps smaller)")
-    if p.seconds_per_point is not None:
+    if cluster is None:
+        typer.echo(f"tasks      {p.chunks:,} chunks, run in this process (no cluster; --workers N or --scheduler ADDR "
+                   "for Dask)")
+    else:
+        from squealjax.sweep.distributed import describe_tasks
+
+        typer.echo(f"tasks      {describe_tasks(cluster)}")
+    if p.seconds_per_point is not None and cluster is None:
         typer.echo(f"compile    {describe_seconds(p.compile_seconds)} (once per run)")
         typer.echo(f"time       {describe_seconds(p.estimated_seconds)} ({1 / p.seconds_per_point:,.0f} points/s on this machine)")
+    elif p.seconds_per_point is not None:
+        typer.echo(f"compile    {describe_seconds(p.compile_seconds)} (once per kernel shape: workers share the "
+                   "persistent compilation cache)")
+        typer.echo(f"time       {describe_seconds(cluster.estimated_seconds)} with {cluster.parallel} worker threads "
+                   f"({1 / p.seconds_per_point:,.0f} points/s per thread, timed on {cluster.calibrated_on}; "
+                   "plus a few ms per task)")
+    elif cluster is not None and cluster.cluster and not cluster.workers:
+        typer.echo("time       unknown: no workers are connected to the scheduler yet")
 
 
 @command("info")
@@ -456,7 +507,7 @@ def info_command(
     for n in r.derived:
         typer.echo(f"  derived {n}")
     if "sample" in r.axes and "critical" in r.maps and not r.axes.keys() - {"sample"}:
-        from squealjax.propensity import propensity
+        from squealjax.scatter import propensity
 
         p = propensity(r)
         typer.echo(f"  scatter: {int(p.n):,} samples; {r.attrs.get('critical', {}).get('over', '')}_crit mean "

@@ -13,7 +13,7 @@ Method:
   constraints by ``|equals|`` (1 where ``equals = 0``), so every quantity the
   optimiser sees is of order one.
 * Gradient of the objective: ``d critical / d p`` from
-  :func:`squealjax.sensitivity.sensitivity_with` (implicit function theorem on
+  :func:`squealjax.derivatives.sensitivity_with` (implicit function theorem on
   the crossing eigenvalue, JAX autodiff; no finite differences). Constraint
   gradients: ``jax.jacfwd`` of the expression, evaluated by walking its
   validated syntax tree with ``jax.numpy`` (never ``eval``).
@@ -765,7 +765,7 @@ class _Evaluator:
     # -- objective ------------------------------------------------------------
     def evaluate(self, x: np.ndarray) -> tuple[float, float, int, np.ndarray]:
         """``(objective, critical, status, d objective / d p)`` at scaled ``x``."""
-        from squealjax.sensitivity import sensitivity_with
+        from squealjax.derivatives import sensitivity_with
 
         x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
         key = x.tobytes()

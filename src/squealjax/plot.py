@@ -85,7 +85,7 @@ def plot_result(result: SweepResult, out: str | os.PathLike, *, dpi: int = 130) 
 
 def branches_of(result: SweepResult):
     """Tracked root-locus branches of a 1-D eigenvalue sweep (points done only)."""
-    from squealjax.branches import from_eigenvalues
+    from squealjax.rootlocus import from_eigenvalues
 
     (name,) = result.axes
     d = result.done
@@ -213,7 +213,7 @@ def _contours(result: SweepResult, ax, x: np.ndarray, y: np.ndarray) -> None:
 
 
 def _propensity(result: SweepResult, fig, ax) -> None:
-    from squealjax.propensity import propensity
+    from squealjax.scatter import propensity
 
     p = propensity(result)
     crit = result.attrs.get("critical") or {}

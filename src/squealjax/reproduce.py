@@ -50,7 +50,7 @@ def reproduce(
     """
     import squealjax as sj
     from squealjax.io.hdf5 import load
-    from squealjax.branches import plot_branches
+    from squealjax.rootlocus import plot_branches
     from squealjax.plot import branches_of, plot_result
     from squealjax.sweep.spec import load_spec
 

@@ -31,7 +31,7 @@ from squealjax.io.hdf5 import Dataset, Layout, ResultWriter
 from squealjax.kernels import state
 from squealjax.onset import FIELDS as HOPF_FIELDS
 from squealjax.onset import MAX_CHANGES, hopf_with
-from squealjax.sensitivity import sensitivity_with
+from squealjax.derivatives import sensitivity_with
 from squealjax.sweep import grid
 from squealjax.sweep.sample import SAMPLE_AXIS
 from squealjax.sweep.spec import SENSITIVITY_PREFIX, SweepSpec
@@ -252,6 +252,8 @@ def run_sweep(
     resume: bool = False,
     force: bool = False,
     progress: Callable[[Progress], None] | None = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
 ) -> Path:
     """Evaluate ``spec`` into the HDF5 file ``out``, chunk by chunk.
 
@@ -261,6 +263,12 @@ def run_sweep(
         resume: finish a partly written file of the same spec.
         force: replace an existing file.
         progress: called after each chunk is written.
+        scheduler: compute the chunks on the Dask cluster at this address
+            (e.g. ``tcp://HOST:8786``); this process stays the only writer.
+        workers: compute them on a local Dask cluster of this many worker
+            processes. With neither (the default) the sweep runs in this
+            process and Dask is not imported. See
+            :mod:`squealjax.sweep.distributed`.
 
     Raises:
         ResultFileError: existing file without ``resume``/``force``, a file
@@ -268,6 +276,11 @@ def run_sweep(
         SpecError: a derived parameter outside its physical range.
         SweepInterrupted: Ctrl-C; the chunks written so far are kept.
     """
+    if scheduler is not None or workers is not None:
+        from squealjax.sweep.distributed import run_sweep_distributed
+
+        return run_sweep_distributed(spec, out, resume=resume, force=force, progress=progress,
+                                     scheduler=scheduler, workers=workers)
     out = Path(out)
     if resume and force:
         raise SquealjaxError("--resume and --force contradict each other: choose one")
@@ -325,7 +338,7 @@ def run_sweep(
 def _branch_order(writer: ResultWriter, spec: SweepSpec) -> np.ndarray:
     """Mode identities along a 1-D eigenvalue sweep (needs the whole axis, so
     it is computed once every chunk is written)."""
-    from squealjax.branches import track
+    from squealjax.rootlocus import track
 
     lam = writer.read("eigenvalues_re") + 1j * writer.read("eigenvalues_im")
     return track(lam, spec.axes[0].values).astype(np.int8)

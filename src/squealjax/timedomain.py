@@ -11,7 +11,7 @@ products only: no matrix exponential, no eigen-decomposition), then measures
 the envelope growth rate and the frequency of the simulated displacement
 signal and compares them with the prediction.
 
-    >>> import squealjax.verify as sv
+    >>> import squealjax.timedomain as sv
     >>> r = sv.verify("vonwagner", over="Omega", at=40.0)   # doctest: +SKIP
     >>> r.growth_error, r.frequency_error                   # relative  # doctest: +SKIP
 
