@@ -313,6 +313,25 @@ def optimize_command(
         typer.echo(f"wrote {output}")
 
 
+@command("derive")
+def derive_cmd(
+    file: Annotated[Path, typer.Argument(help="TOML mechanics description, or a shipped one: wobbling_disk, hoffmann_block.")],
+    check: Annotated[Optional[str], typer.Option("--check", help="Compare with this built-in model (e.g. vonwagner) and list every differing term; exit status 1 if any differs.")] = None,
+    latex: Annotated[bool, typer.Option("--latex", help="Also print M, D, K and the balance in LaTeX.")] = False,
+) -> None:
+    """Derive the linearised M, D, K of a mechanics description by Kane's method.
+
+    Prints M, D, K term by term and the zeroth-order balance (e.g. the driving
+    torque M_A). Needs the optional extra: pip install 'squealjax\\[symbolic]'.
+    Derivations are cached in ~/.cache/squealjax/symbolic.
+    """
+    try:
+        from squealjax.symbolic.cli import derive_command
+    except ImportError as exc:
+        _fail(str(exc))
+    derive_command(file, check, latex)
+
+
 # -- sweeps -----------------------------------------------------------------
 SpecArg = Annotated[Path, typer.Argument(help="Sweep file (TOML), e.g. sweeps/fig10_pad_stiffness.toml.")]
 QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
