@@ -112,12 +112,16 @@ def test_undamped_hoffmann_below_mu_crit_is_stable():
     stiff, mu_crit = R.random_hoffmann(rng, 4000)
     mu = mu_crit * rng.uniform(0.0, 0.98, mu_crit.size)  # mode frequencies well separated
     assert np.all(BIG.is_stable("hoffmann", mu=mu, **stiff))
-    lam = BIG.eigenvalues("hoffmann", mu=mu, **stiff)
-    # the spurious real parts really are there (this is what the tolerance is for) ...
+    lapack = sj.Options(chunk_size=BIG.chunk_size, method="eigenvalues")
+    assert np.all(lapack.is_stable("hoffmann", mu=mu, **stiff))
+    lam = lapack.eigenvalues("hoffmann", mu=mu, **stiff)
+    # LAPACK's spurious real parts really are there (this is what the tolerance is for) ...
     assert np.max(np.abs(lam.real)) > 0
-    # ... and tiny: below 10 eps ||B|| (measured: below 3)
+    # ... and tiny: below 10 eps ||B|| (measured: below 3); the closed-form roots too
     A = R.state_matrix(*R.matrices("hoffmann", dict(stiff, mu=mu)))
     assert np.all(np.abs(lam.real).max(-1) < 10 * R.EPS * R.balanced(A)[1])
+    fast = BIG.eigenvalues("hoffmann", mu=mu, **stiff)
+    assert np.all(np.abs(fast.real).max(-1) < 10 * R.EPS * R.balanced(A)[1])
 
 
 def test_undamped_hoffmann_close_to_coalescence():

@@ -20,13 +20,22 @@ import numpy as np
 
 from squealjax._precision import float64
 from squealjax.errors import ParameterError
-from squealjax.kernels import batching, pointwise
+from squealjax.kernels import batching, pointwise, quartic
 from squealjax.kernels.critical import Search, Status, critical_point
 from squealjax.models import Model
 from squealjax.models import model as lookup_model
 
 #: Stability indicators by name: functions (model, params) -> scalar, > 0 iff unstable.
-INDICATORS = {"eigenvalues": pointwise.eigenvalue_indicator}
+#: ``"fast-2dof"`` is what ``method="auto"`` picks for two-DOF models (the
+#: tiered Hurwitz / closed-form-root indicator of :mod:`squealjax.kernels.quartic`,
+#: same classification as the reference); ``"hurwitz"`` names it explicitly.
+INDICATORS = {
+    "eigenvalues": pointwise.eigenvalue_indicator,
+    "fast-2dof": quartic.hurwitz_indicator,
+    "hurwitz": quartic.hurwitz_indicator,
+}
+#: Per-point eigenvalue kernels of the fast path, by number of DOF (method "auto").
+FAST_EIGENVALUES = {2: (quartic.eigenvalues, quartic.least_stable)}
 
 
 @dataclass(frozen=True)
@@ -78,8 +87,11 @@ class Options:
     Attributes:
         search: scan and bisection settings of the critical-parameter search.
         chunk_size: maximum number of points per compiled kernel call.
-        method: stability indicator: ``"eigenvalues"`` (reference, any number
-            of DOF) or ``"auto"`` (the fastest available for the model).
+        method: stability indicator: ``"eigenvalues"`` (reference, LAPACK,
+            any number of DOF), ``"hurwitz"`` (two-DOF fast path, see
+            :mod:`squealjax.kernels.quartic`) or ``"auto"`` (the fastest
+            available for the model). For two-DOF models every method but
+            ``"eigenvalues"`` also computes eigenvalues in closed form.
     """
 
     search: Search = field(default_factory=Search)
@@ -98,7 +110,19 @@ class Options:
         """The stability indicator this configuration uses for ``model``."""
         if self.method == "auto":
             return INDICATORS.get(f"fast-{model.ndof}dof", INDICATORS["eigenvalues"])
+        if self.method in ("hurwitz", "fast-2dof") and model.ndof != 2:
+            raise ParameterError(
+                f"method {self.method!r} is for two-DOF models; model {model.name!r} has "
+                f"{model.ndof}: use method='auto' or 'eigenvalues'"
+            )
         return INDICATORS[self.method]
+
+    def _eigen_kernels(self, model: Model):
+        """(eigenvalues, least_stable) per-point kernels: closed-form quartic roots
+        for two-DOF models unless ``method="eigenvalues"`` (LAPACK)."""
+        if self.method != "eigenvalues" and model.ndof in FAST_EIGENVALUES:
+            return FAST_EIGENVALUES[model.ndof]
+        return pointwise.eigenvalues, pointwise.least_stable
 
     # -- eigenvalues ------------------------------------------------------
     def eigenvalues(self, model: str | Model, /, **params) -> np.ndarray:
@@ -116,14 +140,14 @@ class Options:
         mdl = _model(model)
         values, shape = mdl.resolve(params)
         with float64():
-            return batching.evaluate(pointwise.eigenvalues, (mdl,), values, shape, self.chunk_size)
+            return batching.evaluate(self._eigen_kernels(mdl)[0], (mdl,), values, shape, self.chunk_size)
 
     def least_stable(self, model: str | Model, /, **params) -> LeastStable:
         """Growth rate (1/s), frequency (Hz) and damping ratio of the least-stable eigenvalue."""
         mdl = _model(model)
         values, shape = mdl.resolve(params)
         with float64():
-            g, f, z = batching.evaluate(pointwise.least_stable, (mdl,), values, shape, self.chunk_size)
+            g, f, z = batching.evaluate(self._eigen_kernels(mdl)[1], (mdl,), values, shape, self.chunk_size)
         return LeastStable(g, f, z)
 
     def is_stable(self, model: str | Model, /, **params) -> np.ndarray:
