@@ -94,10 +94,16 @@ def reproduce(
     echo("")
     echo(f"{'headline':<{width}}  value")
     for key, value in head.items():
-        echo(f"{key:<{width}}  {value:.6g}")
+        # NaN critical value: no instability up to hi (status STABLE)
+        echo(f"{key:<{width}}  {'stable up to 1e4' if np.isnan(value) else f'{value:.6g}'}")
+    # stable on the whole range ranks above every crossing
+    c10s, c11s = np.where(np.isnan(c10), np.inf, c10), np.where(np.isnan(c11), np.inf, c11)
+    def falls(c):  # non-increasing along the axis (to rounding), and overall lower at the end
+        return bool(np.all(c[:-1] >= c[1:] * (1 - 1e-9)) and c[0] > c[-1])
+
     trends = [
-        ("Fig. 10: Omega_crit rises as k falls", bool(np.nanmean(np.diff(c10)) < 0)),
-        ("Fig. 11: lower mu (higher N0) is quieter", bool(c11[0] > c11[-1])),
+        ("Fig. 10: Omega_crit rises as k falls", falls(c10s)),
+        ("Fig. 11: lower mu (higher N0) is quieter", falls(c11s)),
         ("Fig. 12: interior minimum over r", 0 < i < len(r) - 1),
     ]
     echo("")
