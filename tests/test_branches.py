@@ -145,7 +145,7 @@ def hoffmann() -> sb.Branches:
 def test_hoffmann_branches_are_continuous_through_the_coalescence(hoffmann):
     lam = hoffmann.eigenvalues
     spread = np.ptp(lam.imag)
-    raw = sj.eigenvalues("hoffmann", mu=HOFFMANN_MU)
+    raw = sj.Options(method="eigenvalues").eigenvalues("hoffmann", mu=HOFFMANN_MU)  # what branches() uses
     assert _max_jump(lam) < 0.02 * spread  # the largest step is the square-root start of the coalescence
     assert _max_jump(raw) > 5 * _max_jump(lam)  # untracked (sorted by real part) order jumps
     partners = _conjugate_partners(lam)
@@ -200,7 +200,7 @@ def test_branch_fields(hoffmann):
     np.testing.assert_array_equal(hoffmann.growth, lam.real)
     np.testing.assert_allclose(hoffmann.frequency, np.abs(lam.imag) / (2 * np.pi))
     np.testing.assert_allclose(hoffmann.damping_ratio, -lam.real / np.abs(lam))
-    raw = sj.eigenvalues("hoffmann", mu=HOFFMANN_MU)
+    raw = sj.Options(method="eigenvalues").eigenvalues("hoffmann", mu=HOFFMANN_MU)  # what branches() uses
     np.testing.assert_array_equal(np.take_along_axis(raw, hoffmann.perm, axis=1), lam)
     again = sb.from_eigenvalues(raw, HOFFMANN_MU, model="hoffmann", over="mu")  # e.g. a sweep file's output
     np.testing.assert_array_equal(again.eigenvalues, lam)

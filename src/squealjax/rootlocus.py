@@ -307,7 +307,12 @@ def branches(model: str | Model, over: str, values, /, **params) -> Branches:
         if np.ndim(val) != 0:
             raise ParameterError(f"parameter {name!r} must be a scalar here (branches vary only {over!r}), "
                                  f"got shape {np.shape(val)}")
-    lam = np.asarray(analysis.eigenvalues(mdl, **params, **{over: x}))
+    # LAPACK, not the two-DOF closed form: a root locus is a few hundred points,
+    # and LAPACK keeps exactly singular blocks (rigid-body modes: a double root
+    # at 0) at rounding level, where a quartic root solver leaves ~sqrt(eps)
+    # real parts that would read as spurious crossings.
+    reference = analysis.Options(method="eigenvalues")
+    lam = np.asarray(reference.eigenvalues(mdl, **params, **{over: x}))
     return from_eigenvalues(lam, x, model=mdl.name, over=over)
 
 
