@@ -57,7 +57,7 @@ from squealjax.kernels.critical import Status
 from squealjax.models import Model
 from squealjax.models import model as lookup_model
 from squealjax.sweep.expr import CONSTANTS, Expression
-from squealjax.sweep.spec import CriticalSpec, _kind, _Parser, _show
+from squealjax.sweep.spec import CriticalSpec, _kind, _Parser, _show, read_text_file
 
 TOP_KEYS = (
     "title",
@@ -200,16 +200,7 @@ def load_problem(path: str | os.PathLike) -> Problem:
         SpecError: the file cannot be read (naming the path) or is malformed.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SpecError(f"optimisation file {str(p)!r} does not exist; check the path") from None
-    except IsADirectoryError:
-        raise SpecError(f"optimisation file {str(p)!r} is a directory, not a TOML file") from None
-    except UnicodeDecodeError as exc:
-        raise SpecError(f"optimisation file {str(p)!r} is not UTF-8 text: {exc.reason} at byte {exc.start}") from None
-    except OSError as exc:
-        raise SpecError(f"optimisation file {str(p)!r} cannot be read: {exc.strerror or exc}") from None
+    text = read_text_file(p, "optimisation file")
     return parse_problem(text, source=str(p))
 
 

@@ -253,24 +253,28 @@ class SweepSpec:
 # parsing
 
 
+def read_text_file(path: str | Path, kind: str) -> str:
+    """The UTF-8 text of ``path``; SpecError naming the ``kind`` of file and the path otherwise."""
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SpecError(f"{kind} {str(p)!r} does not exist; check the path") from None
+    except IsADirectoryError:
+        raise SpecError(f"{kind} {str(p)!r} is a directory, not a TOML file") from None
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"{kind} {str(p)!r} is not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    except OSError as exc:
+        raise SpecError(f"{kind} {str(p)!r} cannot be read: {exc.strerror or exc}") from None
+
+
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and validate the sweep file at ``path``.
 
     Raises:
         SpecError: the file cannot be read (naming the path) or is malformed.
     """
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SpecError(f"sweep file {str(p)!r} does not exist; check the path") from None
-    except IsADirectoryError:
-        raise SpecError(f"sweep file {str(p)!r} is a directory, not a TOML file") from None
-    except UnicodeDecodeError as exc:
-        raise SpecError(f"sweep file {str(p)!r} is not UTF-8 text: {exc.reason} at byte {exc.start}") from None
-    except OSError as exc:
-        raise SpecError(f"sweep file {str(p)!r} cannot be read: {exc.strerror or exc}") from None
-    return parse_spec(text, source=str(p))
+    return parse_spec(read_text_file(path, "sweep file"), source=str(Path(path)))
 
 
 def parse_spec(text: str, source: str = "<string>") -> SweepSpec:
