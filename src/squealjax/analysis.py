@@ -20,7 +20,7 @@ import numpy as np
 
 from squealjax._precision import float64
 from squealjax.errors import ParameterError
-from squealjax.kernels import batching, pointwise, quartic
+from squealjax.kernels import batching, critical_hurwitz, pointwise, quartic
 from squealjax.kernels.critical import Search, Status, critical_point
 from squealjax.models import Model
 from squealjax.models import model as lookup_model
@@ -159,9 +159,21 @@ class Options:
         """
         mdl = _model(model)
         values, shape = mdl.resolve(params)
+        indicator = self.indicator(mdl)
         with float64():
-            margin = batching.evaluate(self.indicator(mdl), (mdl,), values, shape, self.chunk_size)
-        return margin <= 0
+            if indicator is not quartic.hurwitz_indicator:
+                return batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size) <= 0
+            # Two stages: tier 1 alone everywhere (one fused loop), the tiered
+            # indicator only where tier 1 left the point open (~3% of random
+            # von Wagner points: growth rates between the rounding tolerance
+            # and its kappa cap).
+            code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape, self.chunk_size))
+            unstable = (code == quartic.CLASS_UNSTABLE).reshape(-1)
+            open_ = np.flatnonzero(code.reshape(-1) == quartic.CLASS_OPEN)
+            if open_.size:
+                margin = batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size, at=open_)
+                unstable[open_] = margin > 0
+        return ~unstable.reshape(shape)
 
     # -- critical parameter -----------------------------------------------
     def critical_result(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> CriticalResult:
@@ -185,17 +197,27 @@ class Options:
                 f"{over!r} is searched over (over={over!r}), so it cannot also be given as a parameter; remove it"
             )
         values, shape = mdl.resolve(params, exclude=(over,))
-        scan = self.search.scan(lo, hi)
-        static = (
-            mdl,
-            self.indicator(mdl),
-            over,
-            tuple(float(x) for x in scan),
-            self.search.is_log(lo, hi),
-            self.search.bisection_steps(lo, hi),
-        )
+        scan = tuple(float(x) for x in self.search.scan(lo, hi))
+        log = self.search.is_log(lo, hi)
+        indicator = self.indicator(mdl)
+        static = (mdl, indicator, over, scan, log, self.search.bisection_steps(lo, hi))
         with float64():
-            value, status, changes = batching.evaluate(_critical_point, static, values, shape, self.chunk_size)
+            if indicator is not quartic.hurwitz_indicator:
+                value, status, changes = batching.evaluate(_critical_point, static, values, shape, self.chunk_size)
+                return CriticalResult(value, status, changes, over, lo, hi)
+            # Two-DOF fast path: scan + ITP on the Hurwitz condition; the points
+            # it cannot vouch for (rounding band, ill-conditioned crossings)
+            # are searched again with the tiered indicator, as before.
+            fast = (mdl, over, scan, log, self.search.rtol)
+            value, status, changes, fallback = batching.evaluate(
+                critical_hurwitz.critical_point_hurwitz, fast, values, shape, self.chunk_size
+            )
+            value, status, changes = (np.array(x).reshape(-1) for x in (value, status, changes))
+            redo = np.flatnonzero(np.asarray(fallback).reshape(-1))
+            if redo.size:
+                v, st, ch = batching.evaluate(_critical_point, static, values, shape, self.chunk_size, at=redo)
+                value[redo], status[redo], changes[redo] = v, st, ch
+        value, status, changes = (x.reshape(shape) for x in (value, status, changes))
         return CriticalResult(value, status, changes, over, lo, hi)
 
     def critical(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> np.ndarray:

@@ -58,6 +58,7 @@ def evaluate(
     params: Mapping[str, np.ndarray],
     shape: tuple[int, ...],
     chunk_size: int = DEFAULT_CHUNK_SIZE,
+    at: np.ndarray | None = None,
 ):
     """Evaluate ``point_fn(*static, point_params)`` at every point of ``shape``.
 
@@ -67,14 +68,23 @@ def evaluate(
         params: float64 numpy arrays broadcastable to ``shape``.
         shape: the broadcast shape of the points.
         chunk_size: maximum points per compiled call.
+        at: optional int array of flat (C-order) indices into ``shape``:
+            evaluate only those points (a fast kernel's fallback); non-empty.
 
     Returns:
-        The kernel's outputs as numpy arrays of shape ``shape + per-point shape``.
+        The kernel's outputs as numpy arrays of shape ``shape + per-point
+        shape``, or ``(len(at),) + per-point shape`` with ``at``.
     """
     fn = compiled(point_fn, *static)
     total = int(np.prod(shape, dtype=np.int64))
     fixed = {k: v for k, v in params.items() if v.ndim == 0}
     varying_full = {k: np.broadcast_to(v, shape).reshape(-1) for k, v in params.items() if v.ndim > 0}
+    if at is not None:
+        at = np.asarray(at, dtype=np.int64).reshape(-1)
+        if at.size == 0:
+            raise ValueError("evaluate(at=...) needs at least one index")
+        total, shape = int(at.size), (int(at.size),)
+        varying_full = {k: v[at] for k, v in varying_full.items()}
     if not varying_full:  # a single point: vmap still needs one mapped axis
         name = next(iter(fixed))
         varying_full = {name: fixed.pop(name).reshape(1)}

@@ -156,6 +156,9 @@ __all__ = [
     "BAND_FACTOR",
     "COEFFICIENT_ROUNDING",
     "FALLBACK_BUFFER",
+    "CLASS_OPEN",
+    "CLASS_STABLE",
+    "CLASS_UNSTABLE",
     "HURWITZ_ROUNDING",
     "KAPPA_CAP",
     "NEWTON_STEPS",
@@ -163,6 +166,7 @@ __all__ = [
     "RESIDUAL_LIMIT",
     "eigenvalues",
     "enable_compilation_cache",
+    "hurwitz_class",
     "hurwitz_indicator",
     "hurwitz_indicator_matrices",
     "hurwitz_test",
@@ -171,6 +175,7 @@ __all__ = [
     "quartic_coefficients",
     "quartic_roots",
     "root_margin",
+    "tier1_class",
     "tiers",
 ]
 
@@ -179,6 +184,10 @@ __all__ = [
 # small helpers (all elementwise)
 # ---------------------------------------------------------------------------
 def _entries(X):
+    """The four entries of a 2 x 2 matrix: arrays ``(..., 2, 2)`` are sliced,
+    tuples (from :meth:`squealjax.models.Model.entries`) pass through."""
+    if isinstance(X, tuple):
+        return X
     return X[..., 0, 0], X[..., 0, 1], X[..., 1, 0], X[..., 1, 1]
 
 
@@ -363,8 +372,9 @@ def _prepare(M, D, K):
 # ---------------------------------------------------------------------------
 # tier 1: shifted Hurwitz test
 # ---------------------------------------------------------------------------
-def _shifted_hurwitz(a, sums, s):
-    """Lienard-Chipart test of ``p(mu + s)``: ``(value, certainly_stable, certainly_unstable)``."""
+def _shifted_hurwitz(a, sums, s, band_factor=BAND_FACTOR):
+    """Lienard-Chipart test of ``p(mu + s)``: ``(value, certainly_stable, certainly_unstable)``,
+    each condition decided where it exceeds ``band_factor`` times its rounding bound."""
     c4, c3, c2, c1, c0 = _taylor_shift(a, s)
     # bounds of the shifted coefficients' abs-sums: the same shift of the S_i (s > 0)
     e4, e3, e2, e1, e0 = (COEFFICIENT_ROUNDING * _EPS * x for x in _taylor_shift(sums, s))
@@ -383,8 +393,8 @@ def _shifted_hurwitz(a, sums, s):
         + c3 * c3 * e0
         + HURWITZ_ROUNDING * _EPS * T
     )
-    bh = BAND_FACTOR * err
-    b0, b1, b3 = BAND_FACTOR * e0, BAND_FACTOR * e1, BAND_FACTOR * e3
+    bh = band_factor * err
+    b0, b1, b3 = band_factor * e0, band_factor * e1, band_factor * e3
     pos = (c0 > b0) & (c1 > b1) & (c3 > b3)
     neg = (c0 < -b0) | (c1 < -b1) | (c3 < -b3)
     stable = pos & (h3 > bh)
@@ -841,6 +851,36 @@ def tiers(M, D, K):
     _, decided1 = _tier1(a, sums, base)
     _, reliable = _tier2(M, D, K, a, base, bal)
     return jnp.where(decided1, 1, jnp.where(reliable, 2, 3)).astype(jnp.int8)
+
+
+#: Codes of :func:`tier1_class`.
+CLASS_STABLE, CLASS_UNSTABLE, CLASS_OPEN = 0, 1, 2
+
+
+def tier1_class(M, D, K):
+    """Tier 1 as a classification only: int8 :data:`CLASS_STABLE`,
+    :data:`CLASS_UNSTABLE` or :data:`CLASS_OPEN` (decide with
+    :func:`hurwitz_indicator`).
+
+    The same decisions as :func:`hurwitz_test`, without its continuous value
+    (whose divisions XLA then drops), on unstaged inputs: for von Wagner's
+    model one fused loop from the parameters to the code, with the model's
+    matrices given as entries (:meth:`squealjax.models.Model.entries`).
+
+    Args:
+        M, D, K: arrays ``(..., 2, 2)`` or tuples of their four entries.
+    """
+    a, sums = _coefficients_and_sums(M, D, K)
+    base, _ = _tolerances(M, D, K, a[0])
+    _, stable, _ = _shifted_hurwitz(a, sums, base)
+    _, _, unstable = _shifted_hurwitz(a, sums, base * KAPPA_CAP)
+    code = jnp.where(stable, CLASS_STABLE, jnp.where(unstable, CLASS_UNSTABLE, CLASS_OPEN))
+    return code.astype(jnp.int8)
+
+
+def hurwitz_class(model, params):
+    """Per-point kernel: :func:`tier1_class` of a 2-DOF model at ``params``."""
+    return tier1_class(*model.entries(params))
 
 
 def _point_indicator(M, D, K):

@@ -8,6 +8,7 @@ Kernels only ever see ``Model.build``; adding a model never edits a kernel.
 
 from __future__ import annotations
 
+import contextvars
 import keyword
 import math
 from collections.abc import Callable, Iterable, Mapping
@@ -209,8 +210,58 @@ class Model:
         """``(M, D, K)`` for complete-or-completable ``params`` (pure, traceable)."""
         return self.matrices(self.complete(params))
 
+    def entries(self, params: Mapping[str, jnp.ndarray]) -> tuple[tuple[jnp.ndarray, ...], ...]:
+        """``(M, D, K)`` as tuples of their entries in row-major order (pure, traceable).
+
+        The same values as :meth:`build`, without stacking them into
+        ``(..., n, n)`` arrays: elementwise kernels (the two-DOF fast path)
+        read the entries directly, which lets XLA fuse the model into the
+        kernel (stacked matrices are materialised and read back: 2.5x slower,
+        measured on von Wagner's model). Matrices the builder makes with
+        :func:`matrix` come out unstacked; any other array is sliced; a
+        builder that cannot run on unstacked matrices is called normally.
+        """
+        full = self.complete(params)
+        token = _UNSTACKED.set(True)
+        try:
+            built = self.matrices(full)
+        except Exception:  # noqa: BLE001 - e.g. jnp.zeros_like(M): build stacked instead
+            built = None
+        finally:
+            _UNSTACKED.reset(token)
+        if built is None or any(not isinstance(X, (Unstacked, jnp.ndarray, np.ndarray)) for X in built):
+            built = self.matrices(full)
+        n = self.ndof
+        return tuple(
+            X.flat if isinstance(X, Unstacked) else tuple(jnp.asarray(X)[..., i, j] for i in range(n) for j in range(n))
+            for X in built
+        )
+
     def __repr__(self) -> str:
         return f"Model({self.name!r}, ndof={self.ndof}, parameters={list(self.parameter_names)})"
+
+
+#: Set while :meth:`Model.entries` calls a builder: :func:`matrix` then returns
+#: :class:`Unstacked` entries instead of a stacked array.
+_UNSTACKED = contextvars.ContextVar("squealjax_unstacked_matrices", default=False)
+
+
+class Unstacked:
+    """A matrix kept as its entries (what :func:`matrix` returns inside
+    :meth:`Model.entries`). ``flat``: the entries in row-major order, float64
+    arrays broadcast to one shape. Converts to the stacked array on demand."""
+
+    def __init__(self, flat: tuple[jnp.ndarray, ...], ncols: int):
+        self.flat = flat
+        self.ncols = ncols
+
+    def stacked(self) -> jnp.ndarray:
+        c = self.ncols
+        rows = [jnp.stack(self.flat[i * c : (i + 1) * c], axis=-1) for i in range(len(self.flat) // c)]
+        return jnp.stack(rows, axis=-2)
+
+    def __jax_array__(self) -> jnp.ndarray:
+        return self.stacked()
 
 
 def matrix(rows: list[list[object]]) -> jnp.ndarray:
@@ -219,6 +270,9 @@ def matrix(rows: list[list[object]]) -> jnp.ndarray:
     Entries may be Python numbers (e.g. ``0``) or arrays; all are broadcast
     together, so a model written with scalars works on arrays too.
     """
+    if _UNSTACKED.get():
+        flat = jnp.broadcast_arrays(*(jnp.asarray(e, dtype=jnp.float64) for row in rows for e in row))
+        return Unstacked(tuple(flat), len(rows[0]))
     flat = [jnp.asarray(e, dtype=jnp.float64) for row in rows for e in row]
     flat = jnp.broadcast_arrays(*flat)
     ncols = len(rows[0])
