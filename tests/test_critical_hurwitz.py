@@ -1,0 +1,214 @@
+"""The two-DOF fast paths of the public API against the reference.
+
+* ``Model.entries`` equals ``Model.build`` for every model;
+* ``is_stable`` (tier 1 alone, the tiered indicator on what it leaves open)
+  classifies like the LAPACK rule on random and near-boundary points;
+* the critical-speed kernel (scan + ITP on the shifted Hurwitz condition,
+  :mod:`squealjax.kernels.critical_hurwitz`) matches the core search
+  (``method="eigenvalues"``: LAPACK eigenvalues with condition numbers, an
+  independent code path) in status and stability changes exactly and in value
+  to 1e-9 relative, flags what it cannot vouch for, and compiles once per
+  chunk shape.
+
+Tolerances: both searches stop at a bracket of relative width ``rtol =
+1e-12``, and the Hurwitz value's rounding noise puts its root within ~1e-11
+of the exact crossing for von Wagner's model (measured worst 3e-11 on 2048
+random points); 1e-9 is the issue's bound and leaves a 30x margin.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.monitoring
+import numpy as np
+import pytest
+
+import references as R
+import squealjax as sj
+from squealjax.kernels import batching, critical_hurwitz, quartic
+from squealjax.models import model
+
+MODELS = ["vonwagner", "shin", "hoffmann", "popp", "popp-preload"]
+
+
+def _wide_vonwagner(rng, n):
+    """Several parameters varied at once over wide ranges, zero damping included."""
+    lu = lambda a, b: np.exp(rng.uniform(np.log(a), np.log(b), n))  # noqa: E731
+    return dict(k=lu(1e5, 1e8), d=rng.uniform(0, 20, n), N0=lu(100, 3e4), mu=rng.uniform(0, 1.2, n),
+                r=rng.uniform(0.05, 0.2, n), d_t=rng.uniform(0, 1, n))
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_entries_equal_the_stacked_matrices(name):
+    mdl = model(name)
+    rng = np.random.default_rng(1)
+    p = R.random_params(name, rng, 16)
+    values, _ = mdl.resolve(p)
+    import jax.numpy as jnp
+
+    full = {k: jnp.asarray(v) for k, v in values.items()}
+    built = mdl.build(full)
+    entries = mdl.entries(full)
+    for X, E in zip(built, entries):
+        assert len(E) == 4
+        for (i, j), e in zip([(0, 0), (0, 1), (1, 0), (1, 1)], E):
+            np.testing.assert_array_equal(np.broadcast_to(np.asarray(e), X.shape[:-2]), np.asarray(X[..., i, j]))
+
+
+def test_entries_of_a_builder_that_needs_stacked_matrices():
+    # a user builder doing array arithmetic on matrix() results still works
+    def build(p):
+        M = sj.matrix([[p["m"], 0.0], [0.0, p["m"]]])
+        return M, 0.01 * M, 2.0 * M + sj.matrix([[p["k"], 0.0], [0.0, p["k"]]])
+
+    mdl = sj.Model(
+        name="entries-user-test", title="t", reference="test", ndof=2,
+        parameters=(sj.Parameter("m", "kg", 1.0, "mass", 0.0, lower_open=True),
+                    sj.Parameter("k", "N/m", 100.0, "stiffness", 0.0)),
+        matrices=build,
+    )
+    import jax.numpy as jnp
+
+    E = mdl.entries({"m": jnp.float64(2.0), "k": jnp.float64(10.0)})
+    assert [float(x) for x in E[2]] == [14.0, 0.0, 0.0, 14.0]
+    assert sj.is_stable(mdl, m=2.0, k=10.0)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_is_stable_matches_the_lapack_rule(name):
+    rng = np.random.default_rng(2)
+    n = 20000
+    p = R.random_params(name, rng, n)
+    fast = sj.is_stable(name, **p)
+    ref = sj.Options(method="eigenvalues").is_stable(name, **p)
+    np.testing.assert_array_equal(fast, ref)
+    assert 0 < fast.sum() < n or name == "hoffmann"
+
+
+def test_is_stable_next_to_the_vonwagner_boundary():
+    # points within 1e-6 relative of the flutter boundary on both sides
+    rng = np.random.default_rng(3)
+    p = R.random_params("vonwagner", rng, 256, exclude=("Omega",))
+    res = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    ok = res.status == sj.Status.CROSSING
+    rows = {k: v[ok] for k, v in p.items()}
+    c = res.value[ok]
+    factors = np.array([1 - 1e-6, 1 - 1e-8, 1 + 1e-8, 1 + 1e-6])
+    grid = {k: np.repeat(v, factors.size) for k, v in rows.items()}
+    omega = (c[:, None] * factors[None, :]).reshape(-1)
+    fast = sj.is_stable("vonwagner", Omega=omega, **grid)
+    ref = sj.Options(method="eigenvalues").is_stable("vonwagner", Omega=omega, **grid)
+    np.testing.assert_array_equal(fast, ref)
+    # and the crossing is where the classification changes
+    expect = np.tile(factors < 1, ok.sum())
+    assert np.mean(fast == expect) > 0.99
+
+
+def test_critical_matches_the_core_search_on_random_vonwagner_points():
+    rng = np.random.default_rng(4)
+    p = _wide_vonwagner(rng, 512)
+    fast = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    np.testing.assert_array_equal(fast.status, ref.status)
+    np.testing.assert_array_equal(fast.changes, ref.changes)
+    crossing = fast.status == sj.Status.CROSSING
+    assert crossing.sum() > 50 and (fast.changes > 1).any() and (fast.status == sj.Status.STABLE).any()
+    np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
+    np.testing.assert_array_equal(np.isnan(fast.value), np.isnan(ref.value))
+
+
+def _kernel(name, over, lo, hi, p, search=sj.Search()):
+    mdl = model(name)
+    values, shape = mdl.resolve(p, exclude=(over,))
+    scan = tuple(float(x) for x in search.scan(lo, hi))
+    static = (mdl, over, scan, search.is_log(lo, hi), search.rtol)
+    return batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape, 1024)
+
+
+def test_kernel_alone_vouches_for_nearly_every_vonwagner_point():
+    # the fast path is what runs: the fallback is for rounding bands and
+    # ill-conditioned crossings, ~none of von Wagner's
+    rng = np.random.default_rng(5)
+    p = R.random_params("vonwagner", rng, 1024, exclude=("Omega",))
+    value, status, changes, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p)
+    assert fallback.mean() < 0.01
+    ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    keep = ~fallback
+    np.testing.assert_array_equal(status[keep], ref.status[keep])
+    np.testing.assert_array_equal(changes[keep], ref.changes[keep])
+    np.testing.assert_allclose(value[keep], ref.value[keep], rtol=1e-9)
+
+
+def test_undamped_coalescence_goes_to_the_reference_search():
+    # Hoffmann's flutter boundary is a coalescence (kappa -> infinity): the
+    # kernel must not answer there itself, and the API's answer is the closed form
+    rng = np.random.default_rng(6)
+    stiff, mu_crit = R.random_hoffmann(rng, 64)
+    value, status, _, fallback = _kernel("hoffmann", "mu", 0.0, 5.0, stiff)
+    crossing = status == sj.Status.CROSSING
+    assert crossing.any()
+    assert fallback[crossing].all()
+    res = sj.critical_result("hoffmann", "mu", 0.0, 5.0, **stiff)
+    np.testing.assert_allclose(res.value, mu_crit, rtol=1e-9)
+
+
+@pytest.mark.parametrize("name, over, lo, hi", [("shin", "N", 0.0, 5000.0), ("popp-preload", "mu", 0.0, 2.0)])
+def test_critical_of_other_models_matches_the_core_search(name, over, lo, hi):
+    rng = np.random.default_rng(7)
+    p = R.random_params(name, rng, 256, exclude=(over,))
+    fast = sj.critical_result(name, over, lo, hi, **p)
+    ref = sj.Options(method="eigenvalues").critical_result(name, over, lo, hi, **p)
+    np.testing.assert_array_equal(fast.status, ref.status)
+    np.testing.assert_array_equal(fast.changes, ref.changes)
+    crossing = fast.status == sj.Status.CROSSING
+    assert crossing.any()
+    np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
+
+
+def test_padding_and_chunking_give_identical_results():
+    rng = np.random.default_rng(8)
+    p = R.random_params("vonwagner", rng, 300, exclude=("Omega",))
+    whole = sj.Options(chunk_size=512).critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    pieces = sj.Options(chunk_size=64).critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    for name in ("value", "status", "changes"):
+        np.testing.assert_array_equal(getattr(whole, name), getattr(pieces, name))
+    one = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **{k: v[17] for k, v in p.items()})
+    assert float(one.value) == whole.value[17]
+    q = R.random_params("vonwagner", rng, 300)
+    np.testing.assert_array_equal(sj.Options(chunk_size=512).is_stable("vonwagner", **q),
+                                  sj.Options(chunk_size=64).is_stable("vonwagner", **q))
+
+
+def test_no_recompilation_on_later_chunks():
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        rng = np.random.default_rng(9)
+        opts = sj.Options(chunk_size=128)
+        p = R.random_params("vonwagner", rng, 128, exclude=("Omega",))
+        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **p)  # compiles one chunk shape
+        first = len(compiles)
+        assert first >= 1
+        p = R.random_params("vonwagner", rng, 5 * 128 - 3, exclude=("Omega",))  # 5 chunks, last padded
+        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **p)
+        assert len(compiles) == first
+        q = R.random_params("vonwagner", rng, 3 * 128 - 1)
+        opts.is_stable("vonwagner", **q)
+        after = len(compiles)
+        opts.is_stable("vonwagner", **R.random_params("vonwagner", rng, 4 * 128 - 5))
+        assert len(compiles) == after
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def test_codes_of_the_classification_kernel():
+    assert {quartic.CLASS_STABLE, quartic.CLASS_UNSTABLE, quartic.CLASS_OPEN} == {0, 1, 2}
+    M, D, K = R.matrices("vonwagner", {}, R.PAPER_DEFAULTS)
+    assert int(quartic.tier1_class(M, D, K)) == quartic.CLASS_STABLE  # 5 pi rad/s < 29.8
+    M, D, K = R.matrices("vonwagner", {"Omega": 100.0}, R.PAPER_DEFAULTS)
+    assert int(quartic.tier1_class(M, D, K)) == quartic.CLASS_UNSTABLE
