@@ -361,9 +361,10 @@ def test_critical_broadcasting_matches_pointwise():
         for j in range(4):
             one = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, mu=float(mu[i, 0]), N0=float(N0[0, j]))
             assert res.status[i, j] == one.status and res.changes[i, j] == one.changes
-            # a scalar call is a differently compiled program: equal to the bisection's
-            # resolution, not bitwise
-            np.testing.assert_allclose(res.value[i, j], one.value, rtol=2e-12)
+            # a scalar call is a differently compiled program: equal to the search's
+            # resolution, not bitwise (the two-DOF search ends where the Hurwitz
+            # value is rounding noise, ~1e-11 relative for von Wagner's model)
+            np.testing.assert_allclose(res.value[i, j], one.value, rtol=1e-10)
 
 
 def test_critical_chunking_is_identical():

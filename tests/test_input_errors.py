@@ -174,8 +174,10 @@ def test_bad_options():
     # more indicators may be registered later: pin the start of the list
     with pytest.raises(sj.ParameterError, match=r"^unknown method 'fast'; valid: 'auto', 'eigenvalues'"):
         sj.Options(method="fast")
-    with _raises(sj.ParameterError, "scan_points must be an integer >= 2, got 1"):
+    with _raises(sj.ParameterError, "scan_points must be an integer in [2, 1048576], got 1"):
         sj.Search(scan_points=1)
+    with _raises(sj.ParameterError, "scan_points must be an integer in [2, 1048576], got 2097152"):
+        sj.Search(scan_points=1 << 21)
     with _raises(sj.ParameterError, "rtol must be in (0, 1e-2), got 0.5"):
         sj.Search(rtol=0.5)
     with _raises(sj.ParameterError, "spacing must be 'auto', 'log' or 'linear', got 'geo'"):

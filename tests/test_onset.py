@@ -39,8 +39,10 @@ def test_onset_frequency_and_slope_match_numpy_and_finite_differences(model, ove
     rec = hopf(model, over, lo, hi, **params)
     assert rec.status == sj.Status.CROSSING
     c = float(rec.critical)
-    # the record's critical value is the critical search's, exactly
-    assert c == float(sj.critical(model, over, lo, hi, **params))
+    # the record's critical value is the critical search's, to its resolution
+    # (two-DOF critical_result ends where the Hurwitz value is rounding noise,
+    # ~1e-11 relative; the record bisects on the tiered indicator)
+    np.testing.assert_allclose(c, float(sj.critical(model, over, lo, hi, **params)), rtol=1e-10)
     lam = top_eigenvalue(model, **params, **{over: c})
     # eigenvalue condition ~1: numpy and the kernel agree to rounding of |lambda|
     np.testing.assert_allclose(float(rec.onset_frequency), lam.imag / (2 * np.pi), rtol=1e-9)

@@ -35,6 +35,10 @@ class Status(enum.IntEnum):
     NOT_COMPUTED = -1  #: (sweep files) point not evaluated yet
 
 
+#: Largest scan (the two-DOF kernel packs scan indices into 21 bits).
+MAX_SCAN_POINTS = 1 << 20
+
+
 @dataclass(frozen=True)
 class Search:
     """How the critical parameter is searched for (static: one compilation each).
@@ -54,8 +58,10 @@ class Search:
     def __post_init__(self) -> None:
         from squealjax.errors import ParameterError
 
-        if not (isinstance(self.scan_points, int) and self.scan_points >= 2):
-            raise ParameterError(f"scan_points must be an integer >= 2, got {self.scan_points!r}")
+        if not (isinstance(self.scan_points, int) and 2 <= self.scan_points <= MAX_SCAN_POINTS):
+            raise ParameterError(
+                f"scan_points must be an integer in [2, {MAX_SCAN_POINTS}], got {self.scan_points!r}"
+            )
         if not (0 < self.rtol < 1e-2):
             raise ParameterError(f"rtol must be in (0, 1e-2), got {self.rtol!r}")
         if self.spacing not in ("auto", "log", "linear"):

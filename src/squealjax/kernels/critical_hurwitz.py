@@ -24,9 +24,17 @@ evaluated at the crossing pair's estimate ``s + i w``, ``w^2 = c1 / c3``
 (exact on the boundary, where the pair is at ``s +- i w``): the reference
 rule at the crossing. The root is found by ITP (Oliveira & Takahashi 2021,
 ACM TOMS 47(1) 5: bisection's worst case plus one step, superlinear on
-smooth functions; typically 5-7 evaluations instead of bisection's ~35) in
-``log(over)`` for log scans. The value reported is the unstable end of a
-bracket of relative width at most ``rtol``.
+smooth functions) in ``log(over)`` for log scans: von Wagner's crossings
+take 5-15 steps (mean 8.5) instead of bisection's ~38. The value reported is
+the unstable end of a bracket of relative width at most ``rtol``, or the
+point where the value is within rounding noise of zero (:data:`NOISE_LEVEL`;
+H3 is a small difference of large terms, so its sign is noise within ~1e-11
+relative of von Wagner's crossings: below that no bracket means anything).
+
+Fusion. XLA's CPU fusion copies an elementwise producer into each of its
+consumers; a loop whose carried values all depend on the (~300-operation)
+stability test then computes it once per carried value. The scan's state is
+therefore one packed int64 and ITP's brackets travel as complex numbers.
 
 Fallback. A point is flagged (``fallback = True``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
@@ -51,17 +59,23 @@ from squealjax.kernels.critical import Status
 #: search: below it the tolerance ``base * kappa`` is a smooth function along
 #: the bracket (von Wagner's crossings have ``kappa`` < 1.003).
 KAPPA_LIMIT = 10.0
-#: The refinement stops where the value is within this fraction of its
-#: first-order rounding bound: the bound is worst-case, the actual noise of von
-#: Wagner's value measured ~300x smaller (a stop at the full bound left
-#: crossings off by up to 1.3e-9 relative; at 1/256 of it, 3e-11). Only speed
-#: depends on it: where the noise is larger, ITP's steps become bisection's.
-NOISE_FRACTION = 1.0 / 256.0
+#: The refinement stops where the value (``H3 / T``, or ``c_i`` over its
+#: bound, near the root) is this many eps from zero: about its rounding noise
+#: for von Wagner's model (measured 1e-16 to 1e-15), so the answer is as good
+#: as the data allows. Only speed depends on it where the noise is larger
+#: (ITP's steps then become bisection's). Deciding "noise" from the
+#: first-order rounding bound instead was 3.5x slower per step (the bound and
+#: the value in one loop defeat XLA's fusion) and, the bound being worst-case
+#: (~300x the noise), stopped up to 1.3e-9 relative early.
+NOISE_LEVEL = 4.0
 #: ITP's ``n0`` (extra steps allowed over bisection's count) and ``kappa2``.
 ITP_SLACK = 1
 ITP_POWER = 2.0
+#: ITP steps per point: von Wagner's crossings converge in 5-15 (mean 8.5,
+#: 65536 random points, rtol 1e-12); later ones are flagged for the fallback.
+ITP_STEPS = 20
 
-__all__ = ["ITP_POWER", "ITP_SLACK", "KAPPA_LIMIT", "NOISE_FRACTION", "critical_point_hurwitz"]
+__all__ = ["ITP_POWER", "ITP_SLACK", "ITP_STEPS", "KAPPA_LIMIT", "NOISE_LEVEL", "critical_point_hurwitz"]
 
 
 def _node(model, over, params, x):
@@ -81,16 +95,15 @@ def _classify(model, over, params, x):
 def _value(model, over, params, x):
     """``(value, kappa_hat, noise)``: the shifted test's continuous value (> 0:
     unstable) at ``s = base * kappa_hat``; ``noise`` where it is within
-    :data:`NOISE_FRACTION` of its first-order rounding bound (about the
-    actual rounding noise: no sign is meaningful there)."""
+    :data:`NOISE_LEVEL` eps of zero (no sign is meaningful there)."""
     (M, D, K), a, sums, base, bal = _node(model, over, params, x)
     _, c3, _, c1, c0 = quartic._taylor_shift(a, base)
     hopf = c0 > 0  # else a real root crosses: the pair estimate is the real s
     w2 = jnp.where(hopf, jnp.maximum(quartic._div(c1, c3), 0.0), 0.0)
     kappa = quartic._condition_number((base, jnp.sqrt(w2)), M, D, K, bal)
     kappa = jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
-    value, stable, unstable = quartic._shifted_hurwitz(a, sums, base * kappa, band_factor=NOISE_FRACTION)
-    return value, kappa, ~(stable | unstable)
+    value, _, _ = quartic._shifted_hurwitz(a, sums, base * kappa)
+    return value, kappa, jnp.abs(value) <= NOISE_LEVEL * quartic._EPS
 
 
 def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
@@ -115,15 +128,28 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
     size = scan.shape[0]
     x0 = scan[0]
 
-    def scan_step(i, carry):
-        first, previous, changes, band = carry
-        stable, unstable = _classify(model, over, params, scan[i])
-        first = jnp.where((first < 0) & unstable, i, first)
-        changes = changes + ((i > 0) & (unstable != previous)).astype(jnp.int32)
-        return first, unstable, changes, band | ~(stable | unstable)
+    # The scan's state is packed into one int64 per point (first unstable
+    # index + 1, stability changes, previous flag, band flag): with several
+    # carries XLA fuses the whole test into each carry's update and computes
+    # it once per carry (4x the work, measured); one carry, one evaluation.
+    bits = 21  # scan_points < 2**21
 
-    init = (jnp.int32(-1), jnp.zeros((), bool), jnp.int32(0), jnp.zeros((), bool))
-    first, _, changes, band = jax.lax.fori_loop(0, size, scan_step, init)
+    def scan_step(i, state):
+        stable, unstable = _classify(model, over, params, scan[i])
+        first1 = state & ((1 << bits) - 1)
+        changes = (state >> bits) & ((1 << bits) - 1)
+        previous = (state >> (2 * bits)) & 1
+        band = (state >> (2 * bits + 1)) & 1
+        u = unstable.astype(jnp.int64)
+        first1 = jnp.where((first1 == 0) & unstable, i + 1, first1)
+        changes = changes + ((i > 0) & (u != previous)).astype(jnp.int64)
+        band = band | (~(stable | unstable)).astype(jnp.int64)
+        return first1 | (changes << bits) | (u << (2 * bits)) | (band << (2 * bits + 1))
+
+    state = jax.lax.fori_loop(0, size, scan_step, jnp.int64(0))
+    first = (state & ((1 << bits) - 1)).astype(jnp.int32) - 1
+    changes = ((state >> bits) & ((1 << bits) - 1)).astype(jnp.int32)
+    band = ((state >> (2 * bits + 1)) & 1) == 1
     status = jnp.where(first == 0, Status.UNSTABLE_AT_LO, jnp.where(first > 0, Status.CROSSING, Status.STABLE))
     status = status.astype(jnp.int8)
     crossing = status == Status.CROSSING
@@ -139,19 +165,19 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
     fb, _, _ = _value(model, over, params, from_u(b))
     ordered = (fa <= 0) & (fb > 0)
     steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
-    n_max = steps_half + ITP_SLACK
     kappa1 = 0.2 / (b - a)
 
-    def itp_running(st):
-        a, b, _, _, k = st
-        return (b - a > 2.0 * half_width) & (k < n_max + 1)
-
-    def itp_step(st):
-        a, b, fa, fb, k = st
+    def itp_step(_, st):
+        # (a, b) and (fa, fb) travel as complex numbers: two carries that
+        # depend on the new value instead of four (XLA fuses the value into
+        # each dependent carry's update and computes it once per carry)
+        ab, fab, radius = st  # radius = half_width * 2 ** (n_max - k)
+        a, b, fa, fb = ab.real, ab.imag, fab.real, fab.imag
+        running = b - a > 2.0 * half_width
         mid = 0.5 * (a + b)
-        r = half_width * 2.0 ** (n_max - k) - 0.5 * (b - a)
+        r = radius - 0.5 * (b - a)
         delta = kappa1 * (b - a) ** ITP_POWER
-        xf = (fb * a - fa * b) / (fb - fa)  # fa <= 0 < fb: no division by zero
+        xf = (fb * a - fa * b) / jnp.where(running, fb - fa, 1.0)  # fa <= 0 < fb while running
         sigma = jnp.sign(mid - xf)
         xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
         x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
@@ -160,13 +186,19 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
         # within rounding noise of the root (~1e-11 relative for von Wagner's
         # model): no sign below this is meaningful, so the search ends at x
         up = (fx > 0) | noise
-        a = jnp.where(noise, x, jnp.where(up, a, x))
-        return a, jnp.where(up, x, b), jnp.where(up, fa, fx), jnp.where(up, fx, fb), k + 1
+        new_ab = jax.lax.complex(jnp.where(up & ~noise, a, x), jnp.where(up, x, b))
+        new_fab = jax.lax.complex(jnp.where(up, fa, fx), jnp.where(up, fx, fb))
+        return (jnp.where(running, new_ab, ab), jnp.where(running, new_fab, fab),
+                jnp.where(running, 0.5 * radius, radius))
 
-    # vmapped, the loop runs until every point of the chunk has converged;
-    # points without a valid bracket are marked done from the start
+    # A fixed number of steps (vmapped, a while_loop until the chunk's
+    # slowest point converges measured slower); converged points stay put;
+    # points not converged by then are flagged for the fallback. Points
+    # without a valid bracket start converged.
     start_b = jnp.where(ordered & crossing, b, a)
-    a, b, _, _, _ = jax.lax.while_loop(itp_running, itp_step, (a, start_b, fa, fb, jnp.float64(0.0)))
+    init = (jax.lax.complex(a, start_b), jax.lax.complex(fa, fb), half_width * 2.0 ** (steps_half + ITP_SLACK))
+    ab, _, _ = jax.lax.fori_loop(0, ITP_STEPS, itp_step, init)
+    a, b = ab.real, ab.imag
     converged = b - a <= 2.0 * half_width * (1.0 + 1e-12)
     _, kappa, _ = _value(model, over, params, from_u(b))
     value = jnp.where(crossing, from_u(b), jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
