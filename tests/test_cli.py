@@ -41,7 +41,9 @@ def test_eig_json_matches_api():
 def test_critical_json_crossing_and_stable():
     data = json.loads(invoke("critical", "vonwagner", "--over", "Omega", "--lo", "0.01", "--hi", "1e4", "--json").output)
     assert data["status"] == "crossing"
-    assert data["critical"] == float(sj.critical("vonwagner", "Omega", 1e-2, 1e4))
+    # the command prints the Hopf record (its own bisection): equal to the
+    # critical search to the search's resolution
+    np.testing.assert_allclose(data["critical"], float(sj.critical("vonwagner", "Omega", 1e-2, 1e4)), rtol=1e-10)
     data = json.loads(invoke("critical", "vonwagner", "--over", "Omega", "--lo", "0.01", "--hi", "1e4",
                              "--set", "k=1e5", "--json").output)
     assert data["status"] == "stable" and data["critical"] is None

@@ -24,6 +24,16 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _setup() -> None:
+    """Before any command: the persistent compilation cache (a second run of
+    the same sweep loads its compiled kernels instead of compiling them).
+    ``SQUEALJAX_COMPILATION_CACHE=off`` disables it; a folder name moves it."""
+    from squealjax import compilation_cache
+
+    compilation_cache.enable()
+
+
 def _fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(1)

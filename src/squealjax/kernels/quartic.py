@@ -111,7 +111,6 @@ uses the sign) but not secant-type root finding.
 from __future__ import annotations
 
 import math
-import os
 
 import jax
 import jax.numpy as jnp
@@ -1043,15 +1042,9 @@ def least_stable(model, params):
 # ---------------------------------------------------------------------------
 # global setup
 # ---------------------------------------------------------------------------
-def enable_compilation_cache(path: str | None = None) -> str:
-    """Switch on JAX's persistent compilation cache (default ``~/.cache/squealjax/jax``).
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Switch on JAX's persistent compilation cache; see
+    :func:`squealjax.compilation_cache.enable` (kept here for older callers)."""
+    from squealjax import compilation_cache
 
-    Compiled kernels are then reused across processes: a later run skips the
-    compilation of every shape an earlier run compiled. Returns the directory.
-    """
-    path = path or os.path.join(os.path.expanduser("~"), ".cache", "squealjax", "jax")
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return path
+    return compilation_cache.enable(path)

@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from squealjax import compilation_cache
 from squealjax.errors import ResultFileError, SquealjaxError, UnknownModelError
 from squealjax.io.hdf5 import ResultWriter
 from squealjax.sweep import grid
@@ -60,7 +61,7 @@ from squealjax.sweep.spec import SweepSpec
 
 INSTALL_HINT = "pip install 'squealjax[distributed]'"
 DEFAULT_CONNECT_TIMEOUT = 5.0  # seconds to reach a scheduler before giving up
-CACHE_ENV = "SQUEALJAX_COMPILATION_CACHE"  # "off" disables the persistent cache on workers
+CACHE_ENV = compilation_cache.CACHE_ENV  # "off" disables the persistent cache on workers
 SINGLE_THREAD_XLA_FLAGS = ("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
 
 
@@ -81,12 +82,8 @@ def _import_distributed():
 
 
 def compilation_cache_dir() -> str | None:
-    """The persistent compilation cache workers use: ``$SQUEALJAX_COMPILATION_CACHE``
-    (``off`` for none), else ``~/.cache/squealjax/jax``."""
-    path = os.environ.get(CACHE_ENV, "").strip()
-    if path.lower() in ("off", "0", "none", "false"):
-        return None
-    return path or os.path.join(os.path.expanduser("~"), ".cache", "squealjax", "jax")
+    """The persistent compilation cache workers use (see :mod:`squealjax.compilation_cache`)."""
+    return compilation_cache.cache_dir()
 
 
 def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> dict[str, str]:
@@ -119,15 +116,7 @@ def _worker_setup() -> None:
     global _SETUP_DONE
     if _SETUP_DONE:
         return
-    import jax
-
-    if jax.config.jax_compilation_cache_dir is None:
-        path = compilation_cache_dir()
-        if path is not None:
-            os.makedirs(path, exist_ok=True)
-            jax.config.update("jax_compilation_cache_dir", path)
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-            jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    compilation_cache.enable()
     _SETUP_DONE = True
 
 
