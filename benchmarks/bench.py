@@ -44,6 +44,7 @@ RANGES = {
 #: Targets of the throughput issue (see benchmarks/README.md).
 TARGETS = {
     "stability": "≥200M points/s and ≥500x vmap(eigvals)",
+    "cores": "2 cores ≥1.8x one",
     "eigenvalues": "≥30x vmap(eigvals), error ≤1e-10|λ|",
     "critical": "≥5M points/s and ≥2000x numpy bisection",
     "sweep": "end-to-end within 1.5x of the kernel",
@@ -178,7 +179,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     import jax.numpy as jnp
 
     import squealjax as sj
-    from squealjax.kernels import batching, quartic
+    from squealjax.kernels import batching, critical_hurwitz, quartic
 
     rows: list[dict] = []
     points = make_points(n, seed=1)
@@ -230,12 +231,13 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     with jax.enable_x64(True):
         tiers = np.asarray(jax.jit(quartic.tiers)(Mj, Dj, Kj))
     tier_share = {f"tier{t}": float(np.mean(tiers == t)) for t in (1, 2, 3)}
-    row("squealjax is_stable (auto: tiered Hurwitz)", "stability", n, first, best,
-        accuracy={"disagreements": disagree, **tier_share}, note="public API (checks, chunking, padding)")
-    # the compiled kernel alone, on device arrays, chunk by chunk
+    row("squealjax is_stable (auto: tier 1 + tiered on the rest)", "stability", n, first, best,
+        accuracy={"disagreements": disagree, **tier_share},
+        note="public API (checks, chunking, padding): tier-1 class everywhere, tiered indicator on its open points")
+    # the compiled tier-1 classification alone, on device arrays, chunk by chunk
     mdl = sj.model("vonwagner")
     values, shape = mdl.resolve(points)
-    fn = batching.compiled(sj.Options().indicator(mdl), mdl)
+    fn = batching.compiled(quartic.hurwitz_class, mdl)
     chunk = batching.DEFAULT_CHUNK_SIZE
     varying = {k: v for k, v in values.items() if v.ndim}
     fixed = {k: v for k, v in values.items() if not v.ndim}
@@ -247,8 +249,9 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
             return [fn(p_, fixed_j) for p_ in pieces][-1].block_until_ready()
 
         _, first, best = timed(kernel, reps)
-    row("is_stable kernel alone (device arrays)", "stability", chunk * len(pieces), first, best,
-        note=f"jit(vmap) of the indicator, chunks of {chunk}, no Python checks")
+    row("tier-1 classification kernel alone (device arrays)", "stability", chunk * len(pieces), first, best,
+        accuracy={"open_fraction": float(np.mean(tiers != 1))},
+        note=f"jit(vmap) of quartic.hurwitz_class, chunks of {chunk}, no Python checks; open points not decided")
     row("squealjax is_stable (method='eigenvalues')", "stability", n, rfirst, rbest,
         note="LAPACK geev with eigenvectors (the reference rule); timed once")
 
@@ -258,6 +261,12 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     sub_ref = {k: v[:n_crit_ref] for k, v in cpoints.items()}
     ref_res, rfirst, rbest = timed(
         lambda: sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **sub_ref), 0)
+    cvalues, cshape = sj.model("vonwagner").resolve(cpoints, exclude=("Omega",))
+    search = sj.Options().search
+    fast_static = (sj.model("vonwagner"), "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)
+    with jax.enable_x64(True):
+        flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast_static, cvalues, cshape)[3]
+    fallback_share = float(np.mean(flags))
     a, b = res.value[:n_crit_ref], ref_res.value
     both = np.isfinite(a) & np.isfinite(b)
     rel = float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both]))) if both.any() else 0.0
@@ -265,7 +274,8 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
         accuracy={"max_rel_diff_vs_eigenvalues": rel,
                   "status_disagreements": int(np.sum(res.status[:n_crit_ref] != ref_res.status)),
                   "compared_points": int(n_crit_ref)},
-        note="scan 128 + bisection to 1e-12, lo=1e-2, hi=1e4")
+        note="scan 128 + ITP on the shifted Hurwitz value, rtol 1e-12, lo=1e-2, hi=1e4 "
+        f"(fallback to the tiered search: {fallback_share:.2%} of points)")
     row("squealjax critical Omega (method='eigenvalues')", "critical", n_crit_ref, rfirst, rbest,
         note=f"LAPACK path on the first {n_crit_ref} points, timed once")
     npts = {k: v[:n_numpy_crit] for k, v in cpoints.items()}
@@ -316,18 +326,15 @@ def worker(config: str, n: int, n_crit: int) -> dict:
     out = {"config": config, "devices": jax.device_count()}
     use_pmap = os.environ.get("SQJ_BENCH_PMAP") == "1"
     mdl = sj.model("vonwagner")
+    from squealjax.kernels import critical_hurwitz, quartic
+
+    search = sj.Options().search
     for label, pts, point_fn, static in (
-        ("is_stable", make_points(n, seed=1), sj.Options().indicator(mdl), (mdl,)),
-        ("critical", make_points(n_crit, seed=2, omega=False), None, None),
+        ("is_stable", make_points(n, seed=1), quartic.hurwitz_class, (mdl,)),
+        ("critical", make_points(n_crit, seed=2, omega=False), critical_hurwitz.critical_point_hurwitz,
+         (mdl, "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)),
     ):
         values, _ = mdl.resolve(pts, exclude=("Omega",) if label == "critical" else ())
-        if label == "critical":
-            from squealjax.analysis import _critical_point
-            opts = sj.Options()
-            scan = opts.search.scan(1e-2, 1e4)
-            static = (mdl, opts.indicator(mdl), "Omega", tuple(float(x) for x in scan), True,
-                      opts.search.bisection_steps(1e-2, 1e4))
-            point_fn = _critical_point
         fn = batching.compiled(point_fn, *static)
         chunk = 16384 if label == "is_stable" else 4096
         varying = {k: v for k, v in values.items() if v.ndim}
@@ -436,19 +443,35 @@ hi = 1e4
         spec = parse_spec(text, "<bench>")
     except Exception as exc:  # noqa: BLE001  (report, do not fail the benchmark)
         return {"row": "sweep end-to-end", "skipped": f"could not build the spec: {exc}"}
+    import squealjax as sj
+    from squealjax.sweep.run import options_for
+
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.h5"
         t0 = time.perf_counter()
-        run_sweep(spec, out, force=True)
+        run_sweep(spec, out, force=True)  # first run: compiles the chunk kernel
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        run_sweep(spec, out, force=True)  # steady state: compiled kernels reused
         elapsed = time.perf_counter() - t0
         size = out.stat().st_size
+    # the kernel alone on the same points, same chunk size, in memory
+    mu, n0 = np.meshgrid(np.linspace(0.1, 0.9, side), np.linspace(500.0, 6000.0, side), indexing="ij")
+    opts = options_for(spec)
+    kernel = math.inf
+    for _ in range(2):  # the first call compiles (points vary in mu and N0 only, as in the sweep)
+        t0 = time.perf_counter()
+        opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, mu=mu.reshape(-1), N0=n0.reshape(-1))
+        kernel = min(kernel, time.perf_counter() - t0)
     pps = side * side / elapsed
     return {
         "row": "sweep end-to-end (critical map -> HDF5)", "kind": "sweep", "points": side * side,
-        "points_per_s": pps, "steady_s": elapsed, "compile_s": None, "peak_rss_mb": peak_rss_mb(),
-        "file_mb": size / 2**20,
-        "kernel_over_sweep": (kernel_points_per_s / pps) if kernel_points_per_s else None,
-        "note": "one run, compilation included",
+        "points_per_s": pps, "steady_s": elapsed, "compile_s": max(first - elapsed, 0.0),
+        "peak_rss_mb": peak_rss_mb(), "file_mb": size / 2**20, "kernel_s": kernel,
+        "sweep_over_kernel": elapsed / kernel,
+        "accuracy": {"sweep_over_kernel": elapsed / kernel, "kernel_s": kernel},
+        "note": f"mu x N0 grid, chunk {opts.chunk_size}; second run timed (compile excluded, reported); "
+        "kernel_s: Options.critical_result on the same points in memory",
     }
 
 
@@ -482,6 +505,8 @@ def print_table(result: dict) -> None:
             else:
                 print(f"  {r['config']:18s} devices={r['devices']}  is_stable {r['is_stable']['points_per_s']:.3g}"
                       f"  critical {r['critical']['points_per_s']:.3g}")
+        for label, ratio in (result.get("cores_ratio") or {}).items():
+            print(f"  2 cores / 1 core, {label}: {ratio:.2f}x")
     if result.get("cache_experiment"):
         print("\npersistent compilation cache (first call: compile + run, fresh process each):")
         for label, r in result["cache_experiment"].items():
@@ -533,6 +558,12 @@ def main(argv=None) -> int:
         print("  cores experiment ...", flush=True)
         result["cores_experiment"] = [run_worker(c, min(args.points, 1 << 20), min(args.critical_points, 1 << 14))
                                       for c in WORKER_CONFIGS]
+        ok = {r["config"]: r for r in result["cores_experiment"] if "error" not in r}
+        if "one-thread" in ok:
+            result["cores_ratio"] = {
+                f"{kernel} ({cfg})": ok[cfg][kernel]["points_per_s"] / ok["one-thread"][kernel]["points_per_s"]
+                for cfg in ("xla-default", "two-devices-pmap") if cfg in ok for kernel in ("is_stable", "critical")
+            }
         print("  compilation-cache experiment ...", flush=True)
         result["cache_experiment"] = run_cache_experiment()
     print_table(result)
