@@ -166,10 +166,12 @@ def test_derived_wobbling_disk_equals_builtin_vonwagner(disk):
         assert np.isfinite(ca).sum() > 20
         np.testing.assert_array_equal(np.isnan(ca), np.isnan(cb))
         ok = np.isfinite(ca)
-        np.testing.assert_array_less(np.abs(ca[ok] - cb[ok]), 1e-12 * ca[ok])
+        # the matrices agree to rounding, not bitwise; the two-DOF critical search
+        # ends where the Hurwitz value is rounding noise (~1e-11 relative)
+        np.testing.assert_array_less(np.abs(ca[ok] - cb[ok]), 1e-10 * ca[ok])
         # the default point, critical speed and its sensitivities
         assert float(sj.critical("vonwagner-derived", "Omega", 1e-2, 1e4)) == pytest.approx(
-            float(sj.critical("vonwagner", "Omega", 1e-2, 1e4)), rel=1e-12)
+            float(sj.critical("vonwagner", "Omega", 1e-2, 1e4)), rel=1e-10)
     finally:
         sj.unregister("vonwagner-derived")
 
