@@ -76,8 +76,9 @@ def test_entries_of_a_builder_that_needs_stacked_matrices():
 
 @pytest.mark.parametrize("name", MODELS)
 def test_is_stable_matches_the_lapack_rule(name):
+    # 10^6 random points per model, every parameter varied at once
     rng = np.random.default_rng(2)
-    n = 20000
+    n = 10**6
     p = R.random_params(name, rng, n)
     fast = sj.is_stable(name, **p)
     ref = sj.Options(method="eigenvalues").is_stable(name, **p)
@@ -204,6 +205,20 @@ def test_no_recompilation_on_later_chunks():
         assert len(compiles) == after
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def test_tier_1b_decides_the_lightly_unstable_points():
+    # growth rates between the base tolerance and its kappa cap (2.8% of these
+    # points) are decided by tier 1 with the estimated kappa: ~none stay open
+    rng = np.random.default_rng(10)
+    p = R.random_params("vonwagner", rng, 1 << 16)
+    mdl = model("vonwagner")
+    values, shape = mdl.resolve(p)
+    code = batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape)
+    assert np.mean(code == quartic.CLASS_OPEN) < 1e-3
+    growth = sj.least_stable("vonwagner", **p).growth_rate
+    light = (growth > 1e-6) & (growth < 0.1)
+    assert light.sum() > 100 and np.all(code[light] == quartic.CLASS_UNSTABLE)
 
 
 def test_codes_of_the_classification_kernel():

@@ -852,6 +852,12 @@ def tiers(M, D, K):
     return jnp.where(decided1, 1, jnp.where(reliable, 2, 3)).astype(jnp.int8)
 
 
+#: Tier 1b (:func:`tier1_class`) trusts its condition-number estimate up to
+#: this value (von Wagner's eigenvalues have kappa < 1.003; coalescing ones
+#: grow without bound and are left to tiers 2 and 3) ...
+KAPPA_TRUSTED = 10.0
+#: ... and decides "unstable" only with this relative margin over it.
+KAPPA_MARGIN = 0.5
 #: Codes of :func:`tier1_class`.
 CLASS_STABLE, CLASS_UNSTABLE, CLASS_OPEN = 0, 1, 2
 
@@ -870,10 +876,24 @@ def tier1_class(M, D, K):
         M, D, K: arrays ``(..., 2, 2)`` or tuples of their four entries.
     """
     a, sums = _coefficients_and_sums(M, D, K)
-    base, _ = _tolerances(M, D, K, a[0])
+    base, bal = _tolerances(M, D, K, a[0])
     _, stable, _ = _shifted_hurwitz(a, sums, base)
     _, _, unstable = _shifted_hurwitz(a, sums, base * KAPPA_CAP)
-    code = jnp.where(stable, CLASS_STABLE, jnp.where(unstable, CLASS_UNSTABLE, CLASS_OPEN))
+    # Tier 1b: what is left has base <= max Re(lambda) <= cap (growth rates
+    # 1e-9 to 0.2 1/s for von Wagner's model: 2.8% of random points). The
+    # reference calls such a point unstable when that real part exceeds
+    # base * kappa of its eigenvalue; kappa is estimated where the top pair
+    # sits, at base + i w with w^2 = c1 / c3 (exact for a pair on the shifted
+    # axis, and within O(growth / damping of the other pair) otherwise), and
+    # the point is called unstable only if it is unstable even at the shift
+    # base * kappa_hat * (1 + KAPPA_MARGIN) with kappa_hat <= KAPPA_TRUSTED.
+    _, c3, _, c1, _ = _taylor_shift(a, base)
+    w2 = jnp.maximum(_div(c1, c3), 0.0)
+    kappa = _condition_number((base, jnp.sqrt(w2)), M, D, K, bal)
+    trusted = jnp.isfinite(kappa) & (kappa <= KAPPA_TRUSTED)
+    shift = base * jnp.where(trusted, jnp.maximum(kappa, 1.0), KAPPA_CAP) * (1.0 + KAPPA_MARGIN)
+    _, _, unstable_b = _shifted_hurwitz(a, sums, jnp.minimum(shift, base * KAPPA_CAP))
+    code = jnp.where(stable, CLASS_STABLE, jnp.where(unstable | unstable_b, CLASS_UNSTABLE, CLASS_OPEN))
     return code.astype(jnp.int8)
 
 
