@@ -215,6 +215,9 @@ def test_tier_1b_decides_the_lightly_unstable_points():
     mdl = model("vonwagner")
     values, shape = mdl.resolve(p)
     code = batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape)
+    open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+    assert open_.size > 0.01 * code.size  # tier 1 alone leaves them open
+    code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape, at=open_)
     assert np.mean(code == quartic.CLASS_OPEN) < 1e-3
     growth = sj.least_stable("vonwagner", **p).growth_rate
     light = (growth > 1e-6) & (growth < 0.1)

@@ -163,17 +163,21 @@ class Options:
         with float64():
             if indicator is not quartic.hurwitz_indicator:
                 return batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size) <= 0
-            # Two stages: tier 1 alone everywhere (one fused loop), the tiered
-            # indicator only where tier 1 left the point open (~3% of random
-            # von Wagner points: growth rates between the rounding tolerance
-            # and its kappa cap).
+            # Stages: tier 1 alone everywhere (one fused loop); tier 1b (with
+            # an estimated condition number) where tier 1 left the point open
+            # (~3% of random von Wagner points: growth rates between the
+            # rounding tolerance and its kappa cap); the tiered indicator on
+            # what is still open (~0 of von Wagner's points).
             code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape, self.chunk_size))
-            unstable = (code == quartic.CLASS_UNSTABLE).reshape(-1)
-            open_ = np.flatnonzero(code.reshape(-1) == quartic.CLASS_OPEN)
-            if open_.size:
-                margin = batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size, at=open_)
-                unstable[open_] = margin > 0
-        return ~unstable.reshape(shape)
+            code = code.reshape(-1)
+            for kernel in (quartic.hurwitz_class_1b, indicator):
+                open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+                if not open_.size:
+                    break
+                out = batching.evaluate(kernel, (mdl,), values, shape, self.chunk_size, at=open_)
+                code[open_] = out if kernel is not indicator else np.where(out > 0, quartic.CLASS_UNSTABLE,
+                                                                            quartic.CLASS_STABLE)
+        return (code != quartic.CLASS_UNSTABLE).reshape(shape)
 
     # -- critical parameter -----------------------------------------------
     def critical_result(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> CriticalResult:

@@ -166,6 +166,7 @@ __all__ = [
     "eigenvalues",
     "enable_compilation_cache",
     "hurwitz_class",
+    "hurwitz_class_1b",
     "hurwitz_indicator",
     "hurwitz_indicator_matrices",
     "hurwitz_test",
@@ -175,6 +176,7 @@ __all__ = [
     "quartic_roots",
     "root_margin",
     "tier1_class",
+    "tier1b_class",
     "tiers",
 ]
 
@@ -852,7 +854,7 @@ def tiers(M, D, K):
     return jnp.where(decided1, 1, jnp.where(reliable, 2, 3)).astype(jnp.int8)
 
 
-#: Tier 1b (:func:`tier1_class`) trusts its condition-number estimate up to
+#: Tier 1b (:func:`tier1b_class`) trusts its condition-number estimate up to
 #: this value (von Wagner's eigenvalues have kappa < 1.003; coalescing ones
 #: grow without bound and are left to tiers 2 and 3) ...
 KAPPA_TRUSTED = 10.0
@@ -876,30 +878,48 @@ def tier1_class(M, D, K):
         M, D, K: arrays ``(..., 2, 2)`` or tuples of their four entries.
     """
     a, sums = _coefficients_and_sums(M, D, K)
-    base, bal = _tolerances(M, D, K, a[0])
+    base, _ = _tolerances(M, D, K, a[0])
     _, stable, _ = _shifted_hurwitz(a, sums, base)
     _, _, unstable = _shifted_hurwitz(a, sums, base * KAPPA_CAP)
-    # Tier 1b: what is left has base <= max Re(lambda) <= cap (growth rates
-    # 1e-9 to 0.2 1/s for von Wagner's model: 2.8% of random points). The
-    # reference calls such a point unstable when that real part exceeds
-    # base * kappa of its eigenvalue; kappa is estimated where the top pair
-    # sits, at base + i w with w^2 = c1 / c3 (exact for a pair on the shifted
-    # axis, and within O(growth / damping of the other pair) otherwise), and
-    # the point is called unstable only if it is unstable even at the shift
-    # base * kappa_hat * (1 + KAPPA_MARGIN) with kappa_hat <= KAPPA_TRUSTED.
+    code = jnp.where(stable, CLASS_STABLE, jnp.where(unstable, CLASS_UNSTABLE, CLASS_OPEN))
+    return code.astype(jnp.int8)
+
+
+def tier1b_class(M, D, K):
+    """Tier 1b, for the points :func:`tier1_class` left open: int8
+    :data:`CLASS_UNSTABLE` or :data:`CLASS_OPEN`.
+
+    Those points have ``base <= max Re(lambda) <= cap`` (growth rates 1e-9
+    to 0.2 1/s for von Wagner's model: 2.8% of random points). The reference
+    calls such a point unstable where that real part exceeds ``base * kappa``
+    of its eigenvalue. ``kappa`` is estimated where the top pair sits, at
+    ``base + i w`` with ``w^2 = c1 / c3`` of the quartic shifted by ``base``
+    (exact for a pair on the shifted axis, and within O(growth rate / damping
+    of the other pair) otherwise); the point is called unstable only if the
+    shifted test finds it unstable even at ``base * kappa_hat * (1 +
+    KAPPA_MARGIN)``, and only where ``kappa_hat <= KAPPA_TRUSTED``.
+    Everything else stays open for tiers 2 and 3. A separate kernel because
+    it costs ~3x tier 1 per point (the condition number's complex arithmetic).
+    """
+    a, sums = _coefficients_and_sums(M, D, K)
+    base, bal = _tolerances(M, D, K, a[0])
     _, c3, _, c1, _ = _taylor_shift(a, base)
     w2 = jnp.maximum(_div(c1, c3), 0.0)
     kappa = _condition_number((base, jnp.sqrt(w2)), M, D, K, bal)
     trusted = jnp.isfinite(kappa) & (kappa <= KAPPA_TRUSTED)
     shift = base * jnp.where(trusted, jnp.maximum(kappa, 1.0), KAPPA_CAP) * (1.0 + KAPPA_MARGIN)
-    _, _, unstable_b = _shifted_hurwitz(a, sums, jnp.minimum(shift, base * KAPPA_CAP))
-    code = jnp.where(stable, CLASS_STABLE, jnp.where(unstable | unstable_b, CLASS_UNSTABLE, CLASS_OPEN))
-    return code.astype(jnp.int8)
+    _, _, unstable = _shifted_hurwitz(a, sums, jnp.minimum(shift, base * KAPPA_CAP))
+    return jnp.where(unstable, CLASS_UNSTABLE, CLASS_OPEN).astype(jnp.int8)
 
 
 def hurwitz_class(model, params):
     """Per-point kernel: :func:`tier1_class` of a 2-DOF model at ``params``."""
     return tier1_class(*model.entries(params))
+
+
+def hurwitz_class_1b(model, params):
+    """Per-point kernel: :func:`tier1b_class` of a 2-DOF model at ``params``."""
+    return tier1b_class(*model.entries(params))
 
 
 def _point_indicator(M, D, K):

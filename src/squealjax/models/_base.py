@@ -140,6 +140,11 @@ class Model:
         """Raise ParameterError if any element of ``value`` is non-finite or out of bounds."""
         p = self.parameter(name)
         label = what or f"parameter {name!r} of model {self.name!r}"
+        if value.size:
+            # fast path: the extremes decide (NaN propagates through min and max)
+            lo, hi = value.min(), value.max()
+            if math.isfinite(lo) and math.isfinite(hi) and p.contains(np.array([lo, hi])).all():
+                return
         if not np.all(np.isfinite(value)):
             bad = value[~np.isfinite(value)].flat[0] if value.ndim else value
             raise ParameterError(f"{label} must be finite, got {float(bad)!r}")
