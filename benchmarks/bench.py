@@ -228,10 +228,16 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     stable, first, best = timed(lambda: sj.is_stable("vonwagner", **points), reps)
     ref_stable, rfirst, rbest = timed(lambda: sj.Options(method="eigenvalues").is_stable("vonwagner", **points), 0)
     disagree = int(np.sum(stable != ref_stable))
+    # which stage of is_stable decides: tier 1, tier 1b on its open points, the tiered indicator on the rest
+    mdl_s = sj.model("vonwagner")
+    svalues, sshape = mdl_s.resolve(points)
     with jax.enable_x64(True):
-        tiers = np.asarray(jax.jit(quartic.tiers)(Mj, Dj, Kj))
-    tier_share = {f"tier{t}": float(np.mean(tiers == t)) for t in (1, 2, 3)}
-    row("squealjax is_stable (auto: tier 1 + tiered on the rest)", "stability", n, first, best,
+        code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl_s,), svalues, sshape))
+        open1 = np.flatnonzero(code == quartic.CLASS_OPEN)
+        if open1.size:
+            code[open1] = batching.evaluate(quartic.hurwitz_class_1b, (mdl_s,), svalues, sshape, at=open1)
+    tier_share = {"open_after_tier1": open1.size / n, "open_after_tier1b": float(np.mean(code == quartic.CLASS_OPEN))}
+    row("squealjax is_stable (auto: tier 1, 1b, tiered)", "stability", n, first, best,
         accuracy={"disagreements": disagree, **tier_share},
         note="public API (checks, chunking, padding): tier-1 class everywhere, tiered indicator on its open points")
     # the compiled tier-1 classification alone, on device arrays, chunk by chunk
@@ -250,7 +256,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 
         _, first, best = timed(kernel, reps)
     row("tier-1 classification kernel alone (device arrays)", "stability", chunk * len(pieces), first, best,
-        accuracy={"open_fraction": float(np.mean(tiers != 1))},
+        accuracy={"open_fraction": tier_share["open_after_tier1"]},
         note=f"jit(vmap) of quartic.hurwitz_class, chunks of {chunk}, no Python checks; open points not decided")
     row("squealjax is_stable (method='eigenvalues')", "stability", n, rfirst, rbest,
         note="LAPACK geev with eigenvectors (the reference rule); timed once")

@@ -69,6 +69,17 @@ factorisation's residual is not at rounding level.
 
 Tier 3, the reference itself (LAPACK ``geev`` on the state matrix).
 
+Classification only (``is_stable``). :func:`tier1_class` is tier 1 without
+its continuous value, one fused loop from a model's entries
+(:meth:`squealjax.models.Model.entries`) to an int8 code; on the points it
+leaves open, :func:`tier1b_class` decides the lightly unstable ones (growth
+rate above ``1.5 * base * kappa_hat``, ``kappa_hat`` the condition number
+estimated at the top pair; see there), and only what both leave open goes to
+the tiered indicator. Tier 1b rests on that estimate, not on a bound: it is
+checked against LAPACK on 10^6 random points of every model
+(``tests/test_critical_hurwitz.py``), and trusted only where the estimate
+is below :data:`KAPPA_TRUSTED` and exceeded by 50%.
+
 Agreement. Tier 1 decides exactly the reference's question wherever it
 decides (for the computed M, D, K, up to the rounding bound). Tier 2
 evaluates the same rule from other, equally accurate eigenvalues: it can
