@@ -46,7 +46,10 @@ class Search:
     Attributes:
         scan_points: number of scan values in ``[lo, hi]``, ends included.
         rtol: relative width of the final bracket; the reported value ``c``
-            is unstable and ``c * (1 - rtol)`` is stable.
+            is unstable and ``c * (1 - rtol)`` is stable. The two-DOF fast
+            path (:mod:`squealjax.kernels.critical_hurwitz`) also stops where
+            the Hurwitz value is rounding noise (~1e-11 relative for von
+            Wagner's model), so asking for less than that buys nothing.
         spacing: ``"log"``, ``"linear"`` or ``"auto"`` (log when ``lo > 0``
             and ``hi / lo >= 10``).
     """
