@@ -18,18 +18,22 @@ chunk's points (vmapping over the scan instead materialises a dozen
 ``(points, scan)`` intermediates: 3x slower, measured).
 
 Refinement. In the first unstable bracket the crossing is the root of the
-continuous value of the shifted test (``-min(c0/S0, c1/S1, c3/S3, H3/T)``)
-with the shift ``s = base * kappa_hat``, ``kappa_hat`` the condition number
-evaluated at the crossing pair's estimate ``s + i w``, ``w^2 = c1 / c3``
-(exact on the boundary, where the pair is at ``s +- i w``): the reference
-rule at the crossing. The root is found by ITP (Oliveira & Takahashi 2021,
-ACM TOMS 47(1) 5: bisection's worst case plus one step, superlinear on
-smooth functions) in ``log(over)`` for log scans: von Wagner's crossings
-take 5-15 steps (mean 8.5) instead of bisection's ~38. The value reported is
-the unstable end of a bracket of relative width at most ``rtol``, or the
-point where the value is within rounding noise of zero (:data:`NOISE_LEVEL`;
-H3 is a small difference of large terms, so its sign is noise within ~1e-11
-relative of von Wagner's crossings: below that no bracket means anything).
+continuous value of the same test (``-min(c0/S0, c1/S1, c3/S3, H3/T)``,
+computed with one division), i.e. where ``max Re(lambda) = base``. The
+reference's boundary is where it equals ``base * kappa``; the difference
+moves the crossing by ``(kappa - 1)`` times the tolerance's own shift of the
+boundary (< 1e-7 relative), so ``kappa_hat``, the condition number evaluated
+at the crossing pair ``base + i w`` (``w^2 = c1 / c3``, exact on the
+boundary), is checked once at the end: up to ``1 + KAPPA_SLACK`` the answer
+is within 1e-9 of the reference's. The root is found by ITP (Oliveira &
+Takahashi 2021, ACM TOMS 47(1) 5: bisection's worst case plus one step,
+superlinear on smooth functions) in ``log(over)`` for log scans: von
+Wagner's crossings take 5-15 steps (mean 8.5) instead of bisection's ~38.
+The value reported is the unstable end of a bracket of relative width at
+most ``rtol``, or the point where the value is within rounding noise of zero
+(:data:`NOISE_LEVEL`; H3 is a small difference of large terms, so its sign
+is noise within ~1e-11 relative of von Wagner's crossings: below that no
+bracket means anything).
 
 Fusion. XLA's CPU fusion copies an elementwise producer into each of its
 consumers; a loop whose carried values all depend on the (~300-operation)
@@ -38,9 +42,9 @@ therefore one packed int64 and ITP's brackets travel as complex numbers.
 
 Fallback. A point is flagged (``fallback = True``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
-a crossing with ``kappa_hat > KAPPA_LIMIT`` (near-defective eigenvalues, e.g.
-an undamped coalescence, where the tolerance varies fast along the bracket),
-a bracket whose ends do not have opposite signs, or ITP not converging.
+a crossing with ``kappa_hat > 1 + KAPPA_SLACK`` (e.g. every undamped
+coalescence, where kappa is unbounded), a bracket whose ends do not have
+opposite signs, or ITP not converging in :data:`ITP_STEPS` steps.
 :meth:`squealjax.Options.critical_result` reruns flagged points with the
 reference search on the tiered indicator. The kernel itself never raises.
 """
@@ -55,10 +59,13 @@ import jax.numpy as jnp
 from squealjax.kernels import quartic
 from squealjax.kernels.critical import Status
 
-#: Crossings whose condition-number estimate exceeds this go to the reference
-#: search: below it the tolerance ``base * kappa`` is a smooth function along
-#: the bracket (von Wagner's crossings have ``kappa`` < 1.003).
-KAPPA_LIMIT = 10.0
+#: The search solves ``max Re(lambda) = base``; the reference's boundary is at
+#: ``base * kappa``. The difference moves a crossing by ``(kappa - 1)`` times
+#: the tolerance's own shift of the boundary (< 1e-7 relative, see
+#: :data:`squealjax.kernels.state.STABILITY_TOLERANCE_FACTOR`), so crossings
+#: with ``kappa_hat <= 1 + KAPPA_SLACK`` are within 1e-9 of the reference
+#: (von Wagner's have ``kappa`` < 1.003); the others go to the reference search.
+KAPPA_SLACK = 1e-2
 #: The refinement stops where the value (``H3 / T``, or ``c_i`` over its
 #: bound, near the root) is this many eps from zero: about its rounding noise
 #: for von Wagner's model (measured 1e-16 to 1e-15), so the answer is as good
@@ -72,10 +79,11 @@ NOISE_LEVEL = 4.0
 ITP_SLACK = 1
 ITP_POWER = 2.0
 #: ITP steps per point: von Wagner's crossings converge in 5-15 (mean 8.5,
-#: 65536 random points, rtol 1e-12); later ones are flagged for the fallback.
-ITP_STEPS = 20
+#: 65536 random points, rtol 1e-12); slower ones are flagged for the fallback.
+#: Vmapped, every point runs all of them (each ~30 ns of the ~0.8 us a point costs).
+ITP_STEPS = 16
 
-__all__ = ["ITP_POWER", "ITP_SLACK", "ITP_STEPS", "KAPPA_LIMIT", "NOISE_LEVEL", "critical_point_hurwitz"]
+__all__ = ["ITP_POWER", "ITP_SLACK", "ITP_STEPS", "KAPPA_SLACK", "NOISE_LEVEL", "critical_point_hurwitz"]
 
 
 def _node(model, over, params, x):
@@ -93,17 +101,24 @@ def _classify(model, over, params, x):
 
 
 def _value(model, over, params, x):
-    """``(value, kappa_hat, noise)``: the shifted test's continuous value (> 0:
-    unstable) at ``s = base * kappa_hat``; ``noise`` where it is within
-    :data:`NOISE_LEVEL` eps of zero (no sign is meaningful there)."""
+    """``(value, noise)``: the shifted test's continuous value at ``s = base``
+    (> 0: unstable); ``noise`` where it is within :data:`NOISE_LEVEL` eps of
+    zero (no sign is meaningful there)."""
+    _, a, sums, base, _ = _node(model, over, params, x)
+    value, _, _ = quartic._shifted_hurwitz(a, sums, base, one_division=True)
+    return value, jnp.abs(value) <= NOISE_LEVEL * quartic._EPS
+
+
+def _kappa_hat(model, over, params, x):
+    """Condition number of the crossing pair, estimated at ``base + i w``,
+    ``w^2 = c1 / c3`` of the quartic shifted by ``base`` (exact where the pair
+    sits on the shifted axis, as it does at the crossing); at ``base`` itself
+    where a real root crosses (``c0 <= 0``). Non-finite: the cap."""
     (M, D, K), a, sums, base, bal = _node(model, over, params, x)
     _, c3, _, c1, c0 = quartic._taylor_shift(a, base)
-    hopf = c0 > 0  # else a real root crosses: the pair estimate is the real s
-    w2 = jnp.where(hopf, jnp.maximum(quartic._div(c1, c3), 0.0), 0.0)
+    w2 = jnp.where(c0 > 0, jnp.maximum(quartic._div(c1, c3), 0.0), 0.0)
     kappa = quartic._condition_number((base, jnp.sqrt(w2)), M, D, K, bal)
-    kappa = jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
-    value, _, _ = quartic._shifted_hurwitz(a, sums, base * kappa)
-    return value, kappa, jnp.abs(value) <= NOISE_LEVEL * quartic._EPS
+    return jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
 
 
 def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
@@ -161,8 +176,8 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
     from_u = jnp.exp if log_spacing else (lambda u: u)
     a, b = to_u(scan[j - 1]), to_u(scan[j])
     half_width = 0.5 * (math.log1p(rtol) if log_spacing else rtol * jnp.abs(scan[j]))
-    fa, _, _ = _value(model, over, params, from_u(a))
-    fb, _, _ = _value(model, over, params, from_u(b))
+    fa, _ = _value(model, over, params, from_u(a))
+    fb, _ = _value(model, over, params, from_u(b))
     ordered = (fa <= 0) & (fb > 0)
     steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
     kappa1 = 0.2 / (b - a)
@@ -182,7 +197,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
         xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
         x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
         x = jnp.clip(x, a, b)
-        fx, _, noise = _value(model, over, params, from_u(x))
+        fx, noise = _value(model, over, params, from_u(x))
         # within rounding noise of the root (~1e-11 relative for von Wagner's
         # model): no sign below this is meaningful, so the search ends at x
         up = (fx > 0) | noise
@@ -200,7 +215,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
     ab, _, _ = jax.lax.fori_loop(0, ITP_STEPS, itp_step, init)
     a, b = ab.real, ab.imag
     converged = b - a <= 2.0 * half_width * (1.0 + 1e-12)
-    _, kappa, _ = _value(model, over, params, from_u(b))
+    kappa = _kappa_hat(model, over, params, from_u(b))
     value = jnp.where(crossing, from_u(b), jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
-    trusted = ~band & (~crossing | (ordered & converged & (kappa <= KAPPA_LIMIT) & jnp.isfinite(value)))
+    trusted = ~band & (~crossing | (ordered & converged & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
     return value, status, changes, ~trusted

@@ -384,12 +384,18 @@ def _prepare(M, D, K):
 # ---------------------------------------------------------------------------
 # tier 1: shifted Hurwitz test
 # ---------------------------------------------------------------------------
-def _shifted_hurwitz(a, sums, s, band_factor=BAND_FACTOR):
+def _shifted_hurwitz(a, sums, s, band_factor=BAND_FACTOR, one_division=False):
     """Lienard-Chipart test of ``p(mu + s)``: ``(value, certainly_stable, certainly_unstable)``,
-    each condition decided where it exceeds ``band_factor`` times its rounding bound."""
+    each condition decided where it exceeds ``band_factor`` times its rounding bound.
+
+    With ``one_division`` the value's minimum of four ratios is found by
+    cross-multiplication and only the smallest is divided (the same value up
+    to rounding): each division is a fusion root that XLA's CPU fusion
+    feeds with its own copy of the whole computation before it."""
     c4, c3, c2, c1, c0 = _taylor_shift(a, s)
     # bounds of the shifted coefficients' abs-sums: the same shift of the S_i (s > 0)
-    e4, e3, e2, e1, e0 = (COEFFICIENT_ROUNDING * _EPS * x for x in _taylor_shift(sums, s))
+    shifted_sums = _taylor_shift(sums, s)
+    e4, e3, e2, e1, e0 = (COEFFICIENT_ROUNDING * _EPS * x for x in shifted_sums)
     sg = jnp.where(c4 < 0, -1.0, 1.0)
     c4, c3, c2, c1, c0 = (sg * x for x in (c4, c3, c2, c1, c0))
     t1 = c3 * c2 * c1
@@ -416,6 +422,19 @@ def _shifted_hurwitz(a, sums, s, band_factor=BAND_FACTOR):
         return jnp.where(bound > 0, x / jnp.where(bound > 0, bound, 1.0), jnp.sign(x)) * (
             COEFFICIENT_ROUNDING * _EPS
         )
+
+    if one_division:
+        _, s3, _, s1, s0 = shifted_sums
+
+        def ratio(x, d):  # (numerator, positive denominator)
+            return jnp.where(d > 0, x, jnp.sign(x)), jnp.where(d > 0, d, 1.0)
+
+        def smaller(p, q):
+            take = p[0] * q[1] <= q[0] * p[1]
+            return jnp.where(take, p[0], q[0]), jnp.where(take, p[1], q[1])
+
+        num, den = smaller(smaller(ratio(c0, s0), ratio(c1, s1)), smaller(ratio(c3, s3), ratio(h3, T)))
+        return -num / den, stable, unstable
 
     margin = jnp.minimum(jnp.minimum(rel(c0, e0), rel(c1, e1)), rel(c3, e3))
     margin = jnp.minimum(margin, jnp.where(T > 0, h3 / jnp.where(T > 0, T, 1.0), jnp.sign(h3)))
