@@ -37,8 +37,12 @@ bracket means anything).
 
 Fusion. XLA's CPU fusion copies an elementwise producer into each of its
 consumers; a loop whose carried values all depend on the (~300-operation)
-stability test then computes it once per carried value. The scan's state is
-therefore one packed int64 and ITP's brackets travel as complex numbers.
+stability test then computes it once per carried value, and each division
+is a fusion root fed its own copy of everything before it. The scan's state
+is therefore one packed int64, ITP's brackets travel as complex numbers, the
+value's minimum of four ratios is found by cross-multiplication with one
+division, and ``kappa_hat`` (complex arithmetic, two more divisions) is left
+out of the loop (measured together: 0.24 -> 1.2M points/s).
 
 Fallback. A point is flagged (``fallback = True``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
