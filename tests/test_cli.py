@@ -127,3 +127,22 @@ def test_optimize_command(tmp_path):
     assert out.exists()
     res = invoke("optimize", problem, "-o", str(out))
     assert res.exit_code == 1 and "exists" in res.output
+
+
+def test_bench_command_writes_every_row(tmp_path):
+    # a tiny run: the rows exist, accuracy is checked against LAPACK, nothing about speed
+    out = tmp_path / "bench.json"
+    res = invoke("bench", "--points", "4096", "--critical-points", "256", "--sweep-points", "1024",
+                 "--reps", "1", "--no-experiments", "--out", str(out))
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    rows = {r["row"]: r for r in data["rows"]}
+    assert data["machine"]["cores"] >= 1
+    for name in ("numpy.linalg.eigvals (stacked 4x4)", "jax.jit(jax.vmap(jnp.linalg.eigvals))",
+                 "squealjax critical Omega (auto)", "numpy bisection baseline (critical Omega)"):
+        assert rows[name]["points_per_s"] > 0
+    assert rows["squealjax eigenvalues (auto: quartic roots)"]["accuracy"]["max_rel_err"] < 1e-10
+    assert rows["squealjax is_stable (auto: tier 1, 1b, tiered)"]["accuracy"]["disagreements"] == 0
+    crit = rows["squealjax critical Omega (auto)"]["accuracy"]
+    assert crit["status_disagreements"] == 0 and crit["max_rel_diff_vs_eigenvalues"] < 1e-9
+    assert any(r["row"].startswith("sweep end-to-end") for r in data["rows"])

@@ -576,6 +576,39 @@ def reproduce_command(
               echo=typer.echo)
 
 
+@command("bench")
+def bench_command(
+    points: Annotated[int, typer.Option(min=1024, help="Points of the stability and eigenvalue rows.")] = 1 << 20,
+    critical_points: Annotated[int, typer.Option(min=64, help="Points of the critical-speed row.")] = 1 << 16,
+    sweep_points: Annotated[int, typer.Option(min=0, help="Points of the end-to-end sweep row (0: skip it).")] = 1 << 20,
+    reps: Annotated[int, typer.Option(min=1, help="Steady-state repetitions per row (the best counts).")] = 3,
+    experiments: Annotated[bool, typer.Option("--experiments/--no-experiments",
+                                              help="Also measure 1 vs 2 cores and the compilation cache "
+                                                   "(fresh processes).")] = True,
+    out: Annotated[Path, typer.Option("--out", help="JSON file for the results.")] = Path("bench.json"),
+) -> None:
+    """Throughput of the kernels against LAPACK baselines on the same random points.
+
+    Rows: numpy.linalg.eigvals and jax.vmap(jnp.linalg.eigvals) (baselines), the
+    eigenvalue, stability and critical-speed kernels (fast path and LAPACK path),
+    a numpy bisection baseline, and a critical-speed sweep to HDF5 end to end.
+    Prints points/s, ratios to the baselines, compile time, peak RSS and accuracy
+    against LAPACK, and writes the same with the machine's CPU and core count as
+    JSON. A full run takes ~5 minutes on 2 cores; the defaults are the issue's
+    sizes. benchmarks/bench.py in a checkout runs the same into
+    benchmarks/results/latest.json.
+    """
+    from squealjax import benchmark
+
+    argv = ["--points", str(points), "--critical-points", str(critical_points), "--sweep-points",
+            str(sweep_points), "--reps", str(reps), "--out", str(out),
+            "--critical-ref-points", str(min(2048, critical_points)),
+            "--numpy-critical-points", str(min(1024, critical_points))]
+    if not experiments:
+        argv.append("--no-experiments")
+    benchmark.main(argv)
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app()
 

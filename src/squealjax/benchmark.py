@@ -1,0 +1,586 @@
+"""Throughput of squealjax's kernels against LAPACK baselines, side by side.
+
+    squealjax bench [--points N] [--out bench.json]
+    .venv/bin/python benchmarks/bench.py [--points N]     # writes benchmarks/results/latest.json
+
+All rows run on the same random von Wagner points (k, d, N0, mu, r and Omega
+varied at once; the critical-speed rows drop Omega). Each row reports points
+per second in steady state (best of ``--reps`` calls after a first call),
+the compile time (first call minus steady state), the process's peak RSS
+after the row, and its accuracy against the LAPACK reference. Then two
+experiments: how to use both cores (XLA threading vs. two host devices with
+``pmap``), and JAX's persistent compilation cache (cold vs. warm process).
+The table is printed and written to JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: How worker processes run this module (``python -m``: works installed or from a checkout).
+_SELF = [sys.executable, "-m", "squealjax.benchmark"]
+
+#: Parameter ranges of the benchmark points (several varied at once).
+RANGES = {
+    "k": ("log", 1e6, 2e7),
+    "d": ("lin", 0.0, 20.0),
+    "N0": ("lin", 500.0, 6000.0),
+    "mu": ("lin", 0.1, 0.9),
+    "r": ("lin", 0.08, 0.2),
+    "Omega": ("log", 1.0, 300.0),
+}
+
+#: Targets of the throughput issue (see benchmarks/README.md).
+TARGETS = {
+    "stability": "≥200M points/s and ≥500x vmap(eigvals)",
+    "cores": "2 cores ≥1.8x one",
+    "eigenvalues": "≥30x vmap(eigvals), error ≤1e-10|λ|",
+    "critical": "≥5M points/s and ≥2000x numpy bisection",
+    "sweep": "end-to-end within 1.5x of the kernel",
+}
+
+
+def make_points(n: int, seed: int = 0, omega: bool = True) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, (kind, lo, hi) in RANGES.items():
+        if name == "Omega" and not omega:
+            continue
+        u = rng.uniform(0.0, 1.0, n)
+        out[name] = np.exp(np.log(lo) + u * (np.log(hi) - np.log(lo))) if kind == "log" else lo + u * (hi - lo)
+    return out
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
+def cpu_info() -> dict[str, object]:
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version()}
+
+
+def timed(fn, reps: int) -> tuple[object, float, float]:
+    """(result, first-call seconds, best steady-state seconds)."""
+    t0 = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - t0
+    best = first if reps == 0 else math.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return out, first, best
+
+
+# ---------------------------------------------------------------------------
+# reference state matrices and eigenvalues (numpy, LAPACK)
+# ---------------------------------------------------------------------------
+def matrices(points: dict[str, np.ndarray]):
+    """M, D, K of von Wagner's model at the points (the package's model, batched)."""
+    import jax
+    import jax.numpy as jnp
+
+    import squealjax as sj
+
+    mdl = sj.model("vonwagner")
+    values, shape = mdl.resolve(points)
+    values = {k: jnp.asarray(np.broadcast_to(v, shape)) for k, v in values.items()}
+    with jax.enable_x64(True):
+        return tuple(np.asarray(X) for X in jax.jit(jax.vmap(mdl.build))(values))
+
+
+def state_matrices(M, D, K) -> np.ndarray:
+    n = M.shape[0]
+    Minv = np.linalg.inv(M)
+    A = np.zeros((n, 4, 4))
+    A[:, :2, 2:] = np.eye(2)
+    A[:, 2:, :2] = -(Minv @ K)
+    A[:, 2:, 2:] = -(Minv @ D)
+    return A
+
+
+def match_error(lam: np.ndarray, ref: np.ndarray) -> float:
+    """max over points of min over permutations of max |lam - ref_perm| / max |ref|."""
+    dist = np.abs(lam[:, :, None] - ref[:, None, :])
+    best = np.full(lam.shape[0], np.inf)
+    for perm in itertools.permutations(range(4)):
+        best = np.minimum(best, dist[:, range(4), list(perm)].max(-1))
+    return float(np.max(best / np.abs(ref).max(-1)))
+
+
+def numpy_vonwagner(points: dict[str, np.ndarray]) -> np.ndarray:
+    """State matrices of eq. (36) in plain numpy (the paper's defaults for the rest)."""
+    p = {"h": 0.02, "r": 0.13, "Theta": 0.16, "k_t": 1.88e7, "d_t": 0.1, "k": 6.0e6, "d": 5.0,
+         "N0": 3000.0, "mu": 0.6, "Omega": 5 * np.pi, **points}
+    p.setdefault("Phi", 2 * np.asarray(p["Theta"]))
+    n = max(np.size(v) for v in p.values())
+    p = {k: np.broadcast_to(np.asarray(v, dtype=float), (n,)) for k, v in p.items()}
+    h, r, Th, Ph, kt, dt, k, d, N0, mu, Om = (p[x] for x in ("h", "r", "Theta", "Phi", "k_t", "d_t", "k", "d",
+                                                             "N0", "mu", "Omega"))
+    D = np.stack([np.stack([mu * N0 * h**2 / (2 * r * Om) + 2 * d * r**2 + dt, Ph * Om], -1),
+                  np.stack([-Ph * Om - mu * d * h * r, dt], -1)], -2)
+    K = np.stack([np.stack([kt + 2 * k * r**2 + N0 * h, mu * N0 * h**2 / (2 * r)], -1),
+                  np.stack([-mu * (k * h * r + 2 * N0 * r), kt + (1 + mu**2) * N0 * h], -1)], -2)
+    A = np.zeros((n, 4, 4))
+    A[:, 0, 2] = A[:, 1, 3] = 1.0
+    A[:, 2:, :2] = -K / Th[:, None, None]
+    A[:, 2:, 2:] = -D / Th[:, None, None]
+    return A
+
+
+def numpy_critical(points: dict[str, np.ndarray], lo: float, hi: float, scan_points: int = 128,
+                   rtol: float = 1e-12) -> np.ndarray:
+    """The numpy baseline of the critical speed: geometric scan + bisection,
+    vectorised over the points, LAPACK eigenvalues of stacked 4 x 4 matrices
+    at every step, stability by ``max Re(lambda) > 0`` (no tolerance)."""
+    n = len(next(iter(points.values())))
+    scan = np.geomspace(lo, hi, scan_points)
+
+    def unstable(omega):
+        return np.linalg.eigvals(numpy_vonwagner(dict(points, Omega=omega))).real.max(-1) > 0
+
+    flags = np.stack([unstable(np.full(n, x)) for x in scan])
+    first = np.argmax(flags, axis=0)
+    found = flags.any(axis=0) & ~flags[0]
+    a = scan[np.maximum(first - 1, 0)]
+    b = scan[first]
+    steps = math.ceil(math.log2(math.log(scan[1] / scan[0]) / math.log1p(rtol))) + 1
+    for _ in range(steps):
+        mid = np.sqrt(a * b)
+        u = unstable(mid)
+        a, b = np.where(u, a, mid), np.where(u, mid, b)
+    return np.where(found, b, np.nan)
+
+
+# ---------------------------------------------------------------------------
+# rows
+# ---------------------------------------------------------------------------
+def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+
+    import squealjax as sj
+    from squealjax.kernels import batching, critical_hurwitz, quartic
+
+    rows: list[dict] = []
+    points = make_points(n, seed=1)
+    M, D, K = matrices(points)
+    A = state_matrices(M, D, K)
+
+    def row(name, kind, n_points, first, best, accuracy=None, note=""):
+        r = {
+            "row": name, "kind": kind, "points": n_points, "points_per_s": n_points / best,
+            "steady_s": best, "compile_s": max(first - best, 0.0), "peak_rss_mb": peak_rss_mb(),
+            "accuracy": accuracy, "note": note,
+        }
+        rows.append(r)
+        print(f"  {name:42s} {r['points_per_s']:12.4g} pts/s  compile {r['compile_s']:6.2f}s", flush=True)
+        return r
+
+    # -- eigenvalue baselines ---------------------------------------------
+    ref, first, best = timed(lambda: np.linalg.eigvals(A), max(1, reps // 2))
+    row("numpy.linalg.eigvals (stacked 4x4)", "baseline-eig", n, first, best, note="LAPACK geev, the reference")
+    with jax.enable_x64(True):
+        vm = jax.jit(jax.vmap(jnp.linalg.eigvals))
+        Aj = jnp.asarray(A)
+        lam, first, best = timed(lambda: np.asarray(jax.block_until_ready(vm(Aj))), max(1, reps // 2))
+    sub = slice(0, min(n, 100_000))
+    row("jax.jit(jax.vmap(jnp.linalg.eigvals))", "baseline-eig", n, first, best,
+        accuracy={"max_rel_err": match_error(lam[sub], ref[sub])})
+
+    # -- eigenvalues --------------------------------------------------------
+    lam, first, best = timed(lambda: sj.eigenvalues("vonwagner", **points), reps)
+    row("squealjax eigenvalues (auto: quartic roots)", "eigenvalues", n, first, best,
+        accuracy={"max_rel_err": match_error(lam[sub], ref[sub])}, note="public API, refined roots")
+    with jax.enable_x64(True):
+        roots = jax.jit(quartic.quartic_roots, static_argnums=3)
+        Mj, Dj, Kj = (jnp.asarray(x) for x in (M, D, K))
+        for refine in (False, True):
+            lam, first, best = timed(lambda: np.asarray(jax.block_until_ready(roots(Mj, Dj, Kj, refine))), reps)
+            row(f"quartic_roots kernel (refine={refine})", "eigenvalues", n, first, best,
+                accuracy={"max_rel_err": match_error(lam[sub], ref[sub])}, note="M, D, K in, one call")
+    nref = min(n, 200_000)
+    pref = {k: v[:nref] for k, v in points.items()}
+    lam, first, best = timed(lambda: sj.Options(method="eigenvalues").eigenvalues("vonwagner", **pref), 1)
+    row("squealjax eigenvalues (method='eigenvalues')", "eigenvalues", nref, first, best,
+        accuracy={"max_rel_err": match_error(lam[: sub.stop], ref[: min(nref, sub.stop)])}, note="LAPACK path")
+
+    # -- stability ----------------------------------------------------------
+    stable, first, best = timed(lambda: sj.is_stable("vonwagner", **points), reps)
+    ref_stable, rfirst, rbest = timed(lambda: sj.Options(method="eigenvalues").is_stable("vonwagner", **points), 0)
+    disagree = int(np.sum(stable != ref_stable))
+    # which stage of is_stable decides: tier 1, tier 1b on its open points, the tiered indicator on the rest
+    mdl_s = sj.model("vonwagner")
+    svalues, sshape = mdl_s.resolve(points)
+    with jax.enable_x64(True):
+        code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl_s,), svalues, sshape))
+        open1 = np.flatnonzero(code == quartic.CLASS_OPEN)
+        if open1.size:
+            code[open1] = batching.evaluate(quartic.hurwitz_class_1b, (mdl_s,), svalues, sshape, at=open1)
+    tier_share = {"open_after_tier1": open1.size / n, "open_after_tier1b": float(np.mean(code == quartic.CLASS_OPEN))}
+    row("squealjax is_stable (auto: tier 1, 1b, tiered)", "stability", n, first, best,
+        accuracy={"disagreements": disagree, **tier_share},
+        note="public API (checks, chunking, padding): tier-1 class everywhere, tiered indicator on its open points")
+    # the compiled tier-1 classification alone, on device arrays, chunk by chunk
+    mdl = sj.model("vonwagner")
+    values, shape = mdl.resolve(points)
+    fn = batching.compiled(quartic.hurwitz_class, mdl)
+    chunk = min(batching.DEFAULT_CHUNK_SIZE, n)
+    varying = {k: v for k, v in values.items() if v.ndim}
+    fixed = {k: v for k, v in values.items() if not v.ndim}
+    with jax.enable_x64(True):
+        pieces = [{k: jnp.asarray(v[s : s + chunk]) for k, v in varying.items()} for s in range(0, n - chunk + 1, chunk)]
+        fixed_j = {k: jnp.asarray(v) for k, v in fixed.items()}
+
+        def kernel():
+            return [fn(p_, fixed_j) for p_ in pieces][-1].block_until_ready()
+
+        _, first, best = timed(kernel, reps)
+    row("tier-1 classification kernel alone (device arrays)", "stability", chunk * len(pieces), first, best,
+        accuracy={"open_fraction": tier_share["open_after_tier1"]},
+        note=f"jit(vmap) of quartic.hurwitz_class, chunks of {chunk}, no Python checks; open points not decided")
+    row("squealjax is_stable (method='eigenvalues')", "stability", n, rfirst, rbest,
+        note="LAPACK geev with eigenvectors (the reference rule); timed once")
+
+    # -- critical speed -----------------------------------------------------
+    cpoints = make_points(n_crit, seed=2, omega=False)
+    res, first, best = timed(lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), max(1, reps // 2))
+    sub_ref = {k: v[:n_crit_ref] for k, v in cpoints.items()}
+    ref_res, rfirst, rbest = timed(
+        lambda: sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **sub_ref), 0)
+    cvalues, cshape = sj.model("vonwagner").resolve(cpoints, exclude=("Omega",))
+    search = sj.Options().search
+    fast_static = (sj.model("vonwagner"), "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)
+    with jax.enable_x64(True):
+        flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast_static, cvalues, cshape)[3]
+    fallback_share = float(np.mean(flags))
+    a, b = res.value[:n_crit_ref], ref_res.value
+    both = np.isfinite(a) & np.isfinite(b)
+    rel = float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both]))) if both.any() else 0.0
+    row("squealjax critical Omega (auto)", "critical", n_crit, first, best,
+        accuracy={"max_rel_diff_vs_eigenvalues": rel,
+                  "status_disagreements": int(np.sum(res.status[:n_crit_ref] != ref_res.status)),
+                  "compared_points": int(n_crit_ref)},
+        note="scan 128 + ITP on the shifted Hurwitz value, rtol 1e-12, lo=1e-2, hi=1e4 "
+        f"(fallback to the tiered search: {fallback_share:.2%} of points)")
+    row("squealjax critical Omega (method='eigenvalues')", "critical", n_crit_ref, rfirst, rbest,
+        note=f"LAPACK path on the first {n_crit_ref} points, timed once")
+    npts = {k: v[:n_numpy_crit] for k, v in cpoints.items()}
+    t0 = time.perf_counter()
+    nvals = numpy_critical(npts, 1e-2, 1e4)
+    elapsed = time.perf_counter() - t0
+    fin = np.isfinite(nvals) & np.isfinite(res.value[:n_numpy_crit])
+    nrel = float(np.max(np.abs(nvals[fin] - res.value[:n_numpy_crit][fin]) / np.abs(nvals[fin]))) if fin.any() else 0.0
+    row("numpy bisection baseline (critical Omega)", "baseline-critical", n_numpy_crit, elapsed, elapsed,
+        accuracy={"max_rel_diff_vs_auto": nrel},
+        note=f"vectorised over {n_numpy_crit} points, timed once and extrapolated per point; "
+        "bare sign of max Re (no tolerance), so values differ by the tolerance's ~1e-9")
+    return rows
+
+
+def add_ratios(rows: list[dict]) -> None:
+    by = {r["row"]: r for r in rows}
+    np_eig = by["numpy.linalg.eigvals (stacked 4x4)"]["points_per_s"]
+    vm_eig = by["jax.jit(jax.vmap(jnp.linalg.eigvals))"]["points_per_s"]
+    np_crit = by["numpy bisection baseline (critical Omega)"]["points_per_s"]
+    for r in rows:
+        if r["kind"] in ("stability", "eigenvalues", "baseline-eig"):
+            r["x_numpy_eigvals"] = r["points_per_s"] / np_eig
+            r["x_vmap_eigvals"] = r["points_per_s"] / vm_eig
+        if r["kind"] in ("critical", "baseline-critical"):
+            r["x_numpy_bisection"] = r["points_per_s"] / np_crit
+
+
+# ---------------------------------------------------------------------------
+# experiments in fresh processes: cores, compilation cache
+# ---------------------------------------------------------------------------
+WORKER_CONFIGS = {
+    "xla-default": {},
+    "one-thread": {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+                   "taskset": "0"},
+    "two-devices-pmap": {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "pmap": "1"},
+}
+
+
+def worker(config: str, n: int, n_crit: int) -> dict:
+    """Steady-state is_stable and critical kernels in this process (see WORKER_CONFIGS)."""
+    import jax
+    import jax.numpy as jnp
+
+    import squealjax as sj
+    from squealjax.kernels import batching
+
+    out = {"config": config, "devices": jax.device_count()}
+    use_pmap = os.environ.get("SQJ_BENCH_PMAP") == "1"
+    mdl = sj.model("vonwagner")
+    from squealjax.kernels import critical_hurwitz, quartic
+
+    search = sj.Options().search
+    for label, pts, point_fn, static in (
+        ("is_stable", make_points(n, seed=1), quartic.hurwitz_class, (mdl,)),
+        ("critical", make_points(n_crit, seed=2, omega=False), critical_hurwitz.critical_point_hurwitz,
+         (mdl, "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)),
+    ):
+        values, _ = mdl.resolve(pts, exclude=("Omega",) if label == "critical" else ())
+        fn = batching.compiled(point_fn, *static)
+        varying = {k: v for k, v in values.items() if v.ndim}
+        fixed = {k: jnp.asarray(v) for k, v in values.items() if not v.ndim}
+        total = len(next(iter(varying.values())))
+        chunk = min(16384 if label == "is_stable" else 4096, total - total % 2)
+        with jax.enable_x64(True):
+            if use_pmap:
+                pfn = jax.pmap(fn, in_axes=(0, None))
+                per = chunk // 2
+                pieces = [{k: jnp.asarray(v[s : s + chunk].reshape(2, per)) for k, v in varying.items()}
+                          for s in range(0, total - chunk + 1, chunk)]
+
+                def run():
+                    return jax.block_until_ready([pfn(p_, fixed) for p_ in pieces])
+            else:
+                pieces = [{k: jnp.asarray(v[s : s + chunk]) for k, v in varying.items()}
+                          for s in range(0, total - chunk + 1, chunk)]
+
+                def run():
+                    return jax.block_until_ready([fn(p_, fixed) for p_ in pieces])
+
+            _, first, best = timed(run, 3)
+        out[label] = {"points_per_s": chunk * len(pieces) / best, "compile_s": max(first - best, 0.0)}
+    return out
+
+
+def run_worker(config: str, n: int, n_crit: int) -> dict:
+    env = dict(os.environ)
+    cfg = WORKER_CONFIGS[config]
+    if "XLA_FLAGS" in cfg:
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + cfg["XLA_FLAGS"]).strip()
+    if cfg.get("pmap"):
+        env["SQJ_BENCH_PMAP"] = "1"
+    cmd = _SELF + ["--worker", config, "--points", str(n),
+           "--critical-points", str(n_crit)]
+    if cfg.get("taskset"):
+        cmd = ["taskset", "-c", cfg["taskset"]] + cmd
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        return {"config": config, "error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def cache_worker() -> dict:
+    """First-call times (compile + run) of is_stable and critical, in this process."""
+    import squealjax as sj
+    from squealjax.kernels import quartic
+
+    cache = os.environ.get("SQJ_BENCH_CACHE")
+    if cache:
+        quartic.enable_compilation_cache(cache)
+    pts = make_points(4096, seed=3)
+    t0 = time.perf_counter()
+    sj.is_stable("vonwagner", **pts)
+    t1 = time.perf_counter()
+    pts.pop("Omega")
+    sj.critical("vonwagner", "Omega", 1e-2, 1e4, **pts)
+    t2 = time.perf_counter()
+    return {"is_stable_first_s": t1 - t0, "critical_first_s": t2 - t1}
+
+
+def run_cache_experiment() -> dict:
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, cache in (("no cache", ""), ("cache cold", tmp), ("cache warm", tmp)):
+            env = dict(os.environ, SQJ_BENCH_CACHE=cache)
+            proc = subprocess.run(_SELF + ["--cache-worker"], env=env,
+                                  capture_output=True, text=True, check=False)
+            out[label] = (json.loads(proc.stdout.strip().splitlines()[-1]) if proc.returncode == 0
+                          else {"error": proc.stderr.strip().splitlines()[-1:]})
+    return out
+
+
+# ---------------------------------------------------------------------------
+# the sweep row (end-to-end, HDF5)
+# ---------------------------------------------------------------------------
+def bench_sweep(points: int, kernel_points_per_s: float | None) -> dict:
+    """A ``points``-point critical-speed map of von Wagner's model through the
+    sweep runner into HDF5, end to end (spec parsing, chunking, kernel,
+    writing), against the critical kernel's own throughput.
+
+    The sweep runner is imported lazily: where ``squealjax.sweep.run`` is
+    missing the row is skipped with a note.
+    """
+    try:
+        from squealjax.sweep.run import run_sweep
+        from squealjax.sweep.spec import parse_spec
+    except ImportError as exc:  # the sweep runner is not there yet
+        return {"row": "sweep end-to-end", "skipped": f"squealjax.sweep.run not available ({exc})"}
+    side = max(2, int(round(math.sqrt(points))))
+    text = f'''
+title = "benchmark"
+model = "vonwagner"
+outputs = ["critical"]
+
+[axes]
+mu = {{ start = 0.1, stop = 0.9, num = {side} }}
+N0 = {{ start = 500.0, stop = 6000.0, num = {side} }}
+
+[critical]
+over = "Omega"
+lo = 1e-2
+hi = 1e4
+'''
+    try:
+        spec = parse_spec(text, "<bench>")
+    except Exception as exc:  # noqa: BLE001  (report, do not fail the benchmark)
+        return {"row": "sweep end-to-end", "skipped": f"could not build the spec: {exc}"}
+    import squealjax as sj
+    from squealjax.sweep.run import options_for
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.h5"
+        t0 = time.perf_counter()
+        run_sweep(spec, out, force=True)  # first run: compiles the chunk kernel
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        run_sweep(spec, out, force=True)  # steady state: compiled kernels reused
+        elapsed = time.perf_counter() - t0
+        size = out.stat().st_size
+    # the kernel alone on the same points, same chunk size, in memory
+    mu, n0 = np.meshgrid(np.linspace(0.1, 0.9, side), np.linspace(500.0, 6000.0, side), indexing="ij")
+    opts = options_for(spec)
+    kernel = math.inf
+    for _ in range(2):  # the first call compiles (points vary in mu and N0 only, as in the sweep)
+        t0 = time.perf_counter()
+        opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, mu=mu.reshape(-1), N0=n0.reshape(-1))
+        kernel = min(kernel, time.perf_counter() - t0)
+    pps = side * side / elapsed
+    return {
+        "row": "sweep end-to-end (critical map -> HDF5)", "kind": "sweep", "points": side * side,
+        "points_per_s": pps, "steady_s": elapsed, "compile_s": max(first - elapsed, 0.0),
+        "peak_rss_mb": peak_rss_mb(), "file_mb": size / 2**20, "kernel_s": kernel,
+        "sweep_over_kernel": elapsed / kernel,
+        "accuracy": {"sweep_over_kernel": elapsed / kernel, "kernel_s": kernel},
+        "note": f"mu x N0 grid, chunk {opts.chunk_size}; second run timed (compile excluded, reported); "
+        "kernel_s: Options.critical_result on the same points in memory",
+    }
+
+
+# ---------------------------------------------------------------------------
+# output
+# ---------------------------------------------------------------------------
+def fmt(x, spec=".3g"):
+    return "-" if x is None else format(x, spec)
+
+
+def print_table(result: dict) -> None:
+    info = result["machine"]
+    print()
+    print(f"machine: {info['cpu']}, {info['cores']} cores; jax {info['jax']}, numpy {info['numpy']}")
+    print(f"{'row':46s} {'points/s':>10s} {'x numpy':>8s} {'x vmap':>8s} {'x bisect':>8s} "
+          f"{'compile s':>9s} {'RSS MB':>7s}  accuracy")
+    for r in result["rows"]:
+        if "skipped" in r:
+            print(f"{r['row']:46s} skipped: {r['skipped']}")
+            continue
+        acc = r.get("accuracy") or {}
+        acc_s = ", ".join(f"{k}={v:.2g}" if isinstance(v, float) else f"{k}={v}" for k, v in acc.items())
+        print(f"{r['row']:46s} {r['points_per_s']:10.3g} {fmt(r.get('x_numpy_eigvals')):>8s} "
+              f"{fmt(r.get('x_vmap_eigvals')):>8s} {fmt(r.get('x_numpy_bisection')):>8s} "
+              f"{fmt(r.get('compile_s'), '.2f'):>9s} {r['peak_rss_mb']:7.0f}  {acc_s}")
+    if result.get("cores_experiment"):
+        print("\nusing both cores (steady-state kernel points/s, fresh process each):")
+        for r in result["cores_experiment"]:
+            if "error" in r:
+                print(f"  {r['config']:18s} failed: {r['error']}")
+            else:
+                print(f"  {r['config']:18s} devices={r['devices']}  is_stable {r['is_stable']['points_per_s']:.3g}"
+                      f"  critical {r['critical']['points_per_s']:.3g}")
+        for label, ratio in (result.get("cores_ratio") or {}).items():
+            print(f"  2 cores / 1 core, {label}: {ratio:.2f}x")
+    if result.get("cache_experiment"):
+        print("\npersistent compilation cache (first call: compile + run, fresh process each):")
+        for label, r in result["cache_experiment"].items():
+            print(f"  {label:12s} " + ", ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}"
+                                              for k, v in r.items()))
+    print("\ntargets: " + "; ".join(f"{k}: {v}" for k, v in TARGETS.items()))
+
+
+def main(argv=None, default_out: str = "bench.json") -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=int, default=1 << 20, help="points of the stability/eigenvalue rows")
+    ap.add_argument("--critical-points", type=int, default=1 << 16, help="points of the critical row (auto)")
+    ap.add_argument("--critical-ref-points", type=int, default=2048, help="points of the LAPACK critical row")
+    ap.add_argument("--numpy-critical-points", type=int, default=1024, help="points of the numpy bisection")
+    ap.add_argument("--sweep-points", type=int, default=1 << 20, help="points of the sweep row (0: skip)")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--no-experiments", action="store_true", help="skip the cores and cache experiments")
+    ap.add_argument("--out", default=default_out, help="JSON file to write (default: %(default)s)")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--cache-worker", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+
+    if args.worker:
+        if os.environ.get("SQJ_BENCH_PMAP") == "1":
+            import jax  # noqa: F401  (XLA_FLAGS must be read before the backend starts)
+        print(json.dumps(worker(args.worker, args.points, args.critical_points)))
+        return 0
+    if args.cache_worker:
+        print(json.dumps(cache_worker()))
+        return 0
+
+    import jax
+
+    import squealjax  # noqa: F401  (x64)
+
+    machine = {**cpu_info(), "jax": jax.__version__, "numpy": np.__version__,
+               "jax_devices": [str(d) for d in jax.devices()]}
+    print(f"{machine['cpu']}, {machine['cores']} cores; {args.points} points", flush=True)
+    rows = run_rows(args.points, args.critical_points, args.critical_ref_points, args.numpy_critical_points,
+                    args.reps)
+    add_ratios(rows)
+    crit = next(r for r in rows if r["row"] == "squealjax critical Omega (auto)")
+    if args.sweep_points:
+        print("  sweep end-to-end ...", flush=True)
+        rows.append(bench_sweep(args.sweep_points, crit["points_per_s"]))
+    result = {"machine": machine, "args": vars(args), "rows": rows, "targets": TARGETS,
+              "time": time.strftime("%Y-%m-%d %H:%M:%S")}
+    if not args.no_experiments:
+        print("  cores experiment ...", flush=True)
+        result["cores_experiment"] = [run_worker(c, min(args.points, 1 << 20), min(args.critical_points, 1 << 14))
+                                      for c in WORKER_CONFIGS]
+        ok = {r["config"]: r for r in result["cores_experiment"] if "error" not in r}
+        if "one-thread" in ok:
+            result["cores_ratio"] = {
+                f"{kernel} ({cfg})": ok[cfg][kernel]["points_per_s"] / ok["one-thread"][kernel]["points_per_s"]
+                for cfg in ("xla-default", "two-devices-pmap") if cfg in ok for kernel in ("is_stable", "critical")
+            }
+        print("  compilation-cache experiment ...", flush=True)
+        result["cache_experiment"] = run_cache_experiment()
+    print_table(result)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2, default=float))
+    print(f"\nwritten {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
