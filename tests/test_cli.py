@@ -146,3 +146,9 @@ def test_bench_command_writes_every_row(tmp_path):
     crit = rows["squealjax critical Omega (auto)"]["accuracy"]
     assert crit["status_disagreements"] == 0 and crit["max_rel_diff_vs_eigenvalues"] < 1e-9
     assert any(r["row"].startswith("sweep end-to-end") for r in data["rows"])
+
+
+def test_bench_rejects_sizes_below_its_minimum():
+    res = invoke("bench", "--points", "10")
+    assert res.exit_code == 2
+    assert "--points" in res.output and "1024" in res.output

@@ -170,13 +170,14 @@ class Options:
             # what is still open (~0 of von Wagner's points).
             code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape, self.chunk_size))
             code = code.reshape(-1)
-            for kernel in (quartic.hurwitz_class_1b, indicator):
+            open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+            if open_.size:
+                code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape,
+                                                self.chunk_size, at=open_)
                 open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
-                if not open_.size:
-                    break
-                out = batching.evaluate(kernel, (mdl,), values, shape, self.chunk_size, at=open_)
-                code[open_] = out if kernel is not indicator else np.where(out > 0, quartic.CLASS_UNSTABLE,
-                                                                            quartic.CLASS_STABLE)
+            if open_.size:
+                margin = batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size, at=open_)
+                code[open_] = np.where(margin > 0, quartic.CLASS_UNSTABLE, quartic.CLASS_STABLE)
         return (code != quartic.CLASS_UNSTABLE).reshape(shape)
 
     # -- critical parameter -----------------------------------------------

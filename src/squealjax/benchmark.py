@@ -389,11 +389,11 @@ def run_worker(config: str, n: int, n_crit: int) -> dict:
 def cache_worker() -> dict:
     """First-call times (compile + run) of is_stable and critical, in this process."""
     import squealjax as sj
-    from squealjax.kernels import quartic
+    from squealjax import compilation_cache
 
     cache = os.environ.get("SQJ_BENCH_CACHE")
     if cache:
-        quartic.enable_compilation_cache(cache)
+        compilation_cache.enable(cache)
     pts = make_points(4096, seed=3)
     t0 = time.perf_counter()
     sj.is_stable("vonwagner", **pts)

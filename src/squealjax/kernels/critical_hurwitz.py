@@ -119,9 +119,8 @@ def _kappa_hat(model, over, params, x):
     sits on the shifted axis, as it does at the crossing); at ``base`` itself
     where a real root crosses (``c0 <= 0``). Non-finite: the cap."""
     (M, D, K), a, sums, base, bal = _node(model, over, params, x)
-    _, c3, _, c1, c0 = quartic._taylor_shift(a, base)
-    w2 = jnp.where(c0 > 0, jnp.maximum(quartic._div(c1, c3), 0.0), 0.0)
-    kappa = quartic._condition_number((base, jnp.sqrt(w2)), M, D, K, bal)
+    c0 = quartic._taylor_shift(a, base)[4]
+    kappa = quartic.pair_condition_number(M, D, K, a, base, bal, pair=c0 > 0)
     return jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
 
 

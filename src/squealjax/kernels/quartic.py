@@ -183,6 +183,7 @@ __all__ = [
     "hurwitz_test",
     "least_stable",
     "onset_frequency",
+    "pair_condition_number",
     "quartic_coefficients",
     "quartic_roots",
     "root_margin",
@@ -384,9 +385,9 @@ def _prepare(M, D, K):
 # ---------------------------------------------------------------------------
 # tier 1: shifted Hurwitz test
 # ---------------------------------------------------------------------------
-def _shifted_hurwitz(a, sums, s, band_factor=BAND_FACTOR, one_division=False):
+def _shifted_hurwitz(a, sums, s, one_division=False):
     """Lienard-Chipart test of ``p(mu + s)``: ``(value, certainly_stable, certainly_unstable)``,
-    each condition decided where it exceeds ``band_factor`` times its rounding bound.
+    each condition decided where it exceeds ``BAND_FACTOR`` times its rounding bound.
 
     With ``one_division`` the value's minimum of four ratios is found by
     cross-multiplication and only the smallest is divided (the same value up
@@ -411,8 +412,8 @@ def _shifted_hurwitz(a, sums, s, band_factor=BAND_FACTOR, one_division=False):
         + c3 * c3 * e0
         + HURWITZ_ROUNDING * _EPS * T
     )
-    bh = band_factor * err
-    b0, b1, b3 = band_factor * e0, band_factor * e1, band_factor * e3
+    bh = BAND_FACTOR * err
+    b0, b1, b3 = BAND_FACTOR * e0, BAND_FACTOR * e1, BAND_FACTOR * e3
     pos = (c0 > b0) & (c1 > b1) & (c3 > b3)
     neg = (c0 < -b0) | (c1 < -b1) | (c3 < -b3)
     stable = pos & (h3 > bh)
@@ -915,6 +916,18 @@ def tier1_class(M, D, K):
     return code.astype(jnp.int8)
 
 
+def pair_condition_number(M, D, K, a, base, bal, pair=True):
+    """Condition number of the eigenvalue pair nearest the shifted axis,
+    estimated without roots: at ``base + i w``, ``w^2 = c1 / c3`` of the quartic
+    shifted by ``base`` (exact for a pair on that axis, as at a flutter
+    crossing; elsewhere within O(growth rate / damping of the other pair)).
+    Where ``pair`` is False (a real root crossing), at ``base`` itself.
+    Used by tier 1b and by the critical kernel's final check."""
+    _, c3, _, c1, _ = _taylor_shift(a, base)
+    w2 = jnp.where(pair, jnp.maximum(_div(c1, c3), 0.0), 0.0)
+    return _condition_number((base, jnp.sqrt(w2)), M, D, K, bal)
+
+
 def tier1b_class(M, D, K):
     """Tier 1b, for the points :func:`tier1_class` left open: int8
     :data:`CLASS_UNSTABLE` or :data:`CLASS_OPEN`.
@@ -933,9 +946,7 @@ def tier1b_class(M, D, K):
     """
     a, sums = _coefficients_and_sums(M, D, K)
     base, bal = _tolerances(M, D, K, a[0])
-    _, c3, _, c1, _ = _taylor_shift(a, base)
-    w2 = jnp.maximum(_div(c1, c3), 0.0)
-    kappa = _condition_number((base, jnp.sqrt(w2)), M, D, K, bal)
+    kappa = pair_condition_number(M, D, K, a, base, bal)
     trusted = jnp.isfinite(kappa) & (kappa <= KAPPA_TRUSTED)
     shift = base * jnp.where(trusted, jnp.maximum(kappa, 1.0), KAPPA_CAP) * (1.0 + KAPPA_MARGIN)
     _, _, unstable = _shifted_hurwitz(a, sums, jnp.minimum(shift, base * KAPPA_CAP))
