@@ -27,7 +27,8 @@ at the crossing pair ``base + i w`` (``w^2 = c1 / c3``, exact on the
 boundary), is checked once at the end: up to ``1 + KAPPA_SLACK`` the answer
 is within 1e-9 of the reference's. The root is found by ITP (Oliveira &
 Takahashi 2021, ACM TOMS 47(1) 5: bisection's worst case plus one step,
-superlinear on smooth functions) in ``log(over)`` for log scans: von
+superlinear on smooth functions) in ``over`` (final bracket ratio
+``1 + rtol`` for log scans, width ``rtol * |x|`` for linear ones): von
 Wagner's crossings take 5-15 steps (mean 8.5) instead of bisection's ~38.
 The value reported is the unstable end of a bracket of relative width at
 most ``rtol``, or the point where the value is within rounding noise of zero
@@ -55,7 +56,6 @@ reference search on the tiered indicator. The kernel itself never raises.
 
 from __future__ import annotations
 
-import math
 
 import jax
 import jax.numpy as jnp
@@ -132,7 +132,8 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
         over: name of the parameter searched over; not in ``params``.
         scan: the scan values (a tuple or array of float64, increasing), as
             :meth:`squealjax.Search.scan` makes them.
-        log_spacing: refine in ``log(over)`` (True) or in ``over``.
+        log_spacing: final bracket ``b / a <= 1 + rtol`` (True) or
+            ``b - a <= rtol * |b|`` (False).
         rtol: relative width of the final bracket.
         params: the point's other parameters, scalars.
 
@@ -172,15 +173,18 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
     status = status.astype(jnp.int8)
     crossing = status == Status.CROSSING
 
-    # bracket in u = log(x) (or x); a point without a crossing refines a dummy
-    # bracket (its result is discarded) so every point runs the same code
+    # The bracket is refined in x itself, also for log scans: a scan bracket
+    # is narrow (a ratio of 1.115 for 128 points over 1e-2..1e4), where log
+    # and linear interpolation differ little, and exp(u) in every step cost
+    # 20% of a step (measured). For log spacing the final width is rtol times
+    # the bracket's lower end (b / a <= 1 + rtol, as for the core kernel). A
+    # point without a crossing refines a dummy bracket (its result is
+    # discarded) so every point runs the same code.
     j = jnp.clip(first, 1, size - 1)
-    to_u = jnp.log if log_spacing else (lambda x: x)
-    from_u = jnp.exp if log_spacing else (lambda u: u)
-    a, b = to_u(scan[j - 1]), to_u(scan[j])
-    half_width = 0.5 * (math.log1p(rtol) if log_spacing else rtol * jnp.abs(scan[j]))
-    fa, _ = _value(model, over, params, from_u(a))
-    fb, _ = _value(model, over, params, from_u(b))
+    a, b = scan[j - 1], scan[j]
+    half_width = 0.5 * rtol * (a if log_spacing else jnp.abs(b))
+    fa, _ = _value(model, over, params, (a))
+    fb, _ = _value(model, over, params, (b))
     ordered = (fa <= 0) & (fb > 0)
     steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
     kappa1 = 0.2 / (b - a)
@@ -200,7 +204,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
         xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
         x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
         x = jnp.clip(x, a, b)
-        fx, noise = _value(model, over, params, from_u(x))
+        fx, noise = _value(model, over, params, (x))
         # within rounding noise of the root (~1e-11 relative for von Wagner's
         # model): no sign below this is meaningful, so the search ends at x
         up = (fx > 0) | noise
@@ -218,7 +222,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
     ab, _, _ = jax.lax.fori_loop(0, ITP_STEPS, itp_step, init)
     a, b = ab.real, ab.imag
     converged = b - a <= 2.0 * half_width * (1.0 + 1e-12)
-    kappa = _kappa_hat(model, over, params, from_u(b))
-    value = jnp.where(crossing, from_u(b), jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
+    kappa = _kappa_hat(model, over, params, (b))
+    value = jnp.where(crossing, (b), jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
     trusted = ~band & (~crossing | (ordered & converged & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
     return value, status, changes, ~trusted
