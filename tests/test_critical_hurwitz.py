@@ -132,12 +132,34 @@ def test_kernel_alone_vouches_for_nearly_every_vonwagner_point():
     rng = np.random.default_rng(5)
     p = R.random_params("vonwagner", rng, 1024, exclude=("Omega",))
     value, status, changes, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p)
-    assert fallback.mean() < 0.01
+    assert (fallback != 0).mean() < 0.01
     ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
-    keep = ~fallback
+    keep = fallback == critical_hurwitz.FALLBACK_NONE
     np.testing.assert_array_equal(status[keep], ref.status[keep])
     np.testing.assert_array_equal(changes[keep], ref.changes[keep])
     np.testing.assert_allclose(value[keep], ref.value[keep], rtol=1e-9)
+
+
+def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
+    # With 3 ITP steps most crossings do not converge: the kernel flags them
+    # FALLBACK_STEPS (not for the reference search), and the API's second
+    # pass with LONG_ITP_STEPS gives what one pass of enough steps gives.
+    rng = np.random.default_rng(9)
+    p = R.random_params("vonwagner", rng, 512, exclude=("Omega",))
+    normal = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    monkeypatch.setattr(critical_hurwitz, "ITP_STEPS", 3)
+    batching.compiled.cache_clear()  # ITP_STEPS is read when the kernel is traced
+    try:
+        _, status, _, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p)
+        crossing = status == sj.Status.CROSSING
+        assert (fallback[crossing] == critical_hurwitz.FALLBACK_STEPS).mean() > 0.5
+        assert not (fallback[~crossing] == critical_hurwitz.FALLBACK_STEPS).any()
+        two_pass = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    finally:
+        batching.compiled.cache_clear()
+    np.testing.assert_array_equal(two_pass.status, normal.status)
+    np.testing.assert_array_equal(two_pass.changes, normal.changes)
+    np.testing.assert_allclose(two_pass.value, normal.value, rtol=1e-10)
 
 
 def test_undamped_coalescence_goes_to_the_reference_search():
@@ -148,7 +170,7 @@ def test_undamped_coalescence_goes_to_the_reference_search():
     value, status, _, fallback = _kernel("hoffmann", "mu", 0.0, 5.0, stiff)
     crossing = status == sj.Status.CROSSING
     assert crossing.any()
-    assert fallback[crossing].all()
+    assert (fallback[crossing] == critical_hurwitz.FALLBACK_REFERENCE).all()
     res = sj.critical_result("hoffmann", "mu", 0.0, 5.0, **stiff)
     np.testing.assert_allclose(res.value, mu_crit, rtol=1e-9)
 
@@ -189,19 +211,25 @@ def test_no_recompilation_on_later_chunks():
 
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
-        rng = np.random.default_rng(9)
-        opts = sj.Options(chunk_size=128)
-        p = R.random_params("vonwagner", rng, 128, exclude=("Omega",))
-        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **p)  # compiles one chunk shape
+        opts = sj.Options(chunk_size=128, stability_chunk_size=128)
+        # two chunks: one chunk shape, compiled once for each CPU device they are dealt out to
+        # (pad stiffness and friction on a grid: no point the fast kernel
+        # hands to another search, which would compile that search)
+        def grid(n):
+            return {"k": np.linspace(2e6, 8e6, n), "mu": np.linspace(0.3, 0.8, n)}
+
+        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **grid(2 * 128))
         first = len(compiles)
         assert first >= 1
-        p = R.random_params("vonwagner", rng, 5 * 128 - 3, exclude=("Omega",))  # 5 chunks, last padded
-        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **p)
+        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **grid(5 * 128 - 3))  # 5 chunks, last padded
         assert len(compiles) == first
-        q = R.random_params("vonwagner", rng, 3 * 128 - 1)
-        opts.is_stable("vonwagner", **q)
+        # (slow speeds: every point decided by tier 1, so no data-dependent later stage)
+        def slow(n):
+            return {**grid(n), "Omega": np.linspace(1.0, 10.0, n)}
+
+        opts.is_stable("vonwagner", **slow(3 * 128 - 1))
         after = len(compiles)
-        opts.is_stable("vonwagner", **R.random_params("vonwagner", rng, 4 * 128 - 5))
+        opts.is_stable("vonwagner", **slow(4 * 128 - 5))
         assert len(compiles) == after
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)

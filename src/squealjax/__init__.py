@@ -8,6 +8,9 @@ Hochlenert & Hagedorn (J. Sound Vib. 302, 2007) with float64 JAX kernels.
 """
 
 from squealjax import _precision  # noqa: F401  (first: float64 before any array exists)
+from squealjax import devices as _devices
+
+_devices.configure()  # one CPU device per core, before JAX's backends start
 
 __version__ = "0.1.0"
 

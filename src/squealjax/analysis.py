@@ -86,7 +86,13 @@ class Options:
 
     Attributes:
         search: scan and bisection settings of the critical-parameter search.
-        chunk_size: maximum number of points per compiled kernel call.
+        chunk_size: maximum number of points per compiled kernel call
+            (eigenvalues, critical parameters, ...).
+        stability_chunk_size: the same for :meth:`is_stable`'s
+            classification, whose points cost ~15 ns each, so that its
+            chunks amortise the ~0.2 ms a kernel call costs on its own
+            (65536: 1.9x faster than 16384 on 2^20 points, measured; 2^18
+            was slower again).
         method: stability indicator: ``"eigenvalues"`` (reference, LAPACK,
             any number of DOF), ``"hurwitz"`` (two-DOF fast path, see
             :mod:`squealjax.kernels.quartic`) or ``"auto"`` (the fastest
@@ -97,10 +103,13 @@ class Options:
     search: Search = field(default_factory=Search)
     chunk_size: int = batching.DEFAULT_CHUNK_SIZE
     method: str = "auto"
+    stability_chunk_size: int = batching.CLASSIFICATION_CHUNK_SIZE
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.chunk_size, int) and self.chunk_size >= 1):
-            raise ParameterError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
+        for name in ("chunk_size", "stability_chunk_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
+                raise ParameterError(f"{name} must be a positive integer, got {value!r}")
         if self.method != "auto" and self.method not in INDICATORS:
             raise ParameterError(
                 f"unknown method {self.method!r}; valid: 'auto', {', '.join(map(repr, INDICATORS))}"
@@ -117,10 +126,14 @@ class Options:
             )
         return INDICATORS[self.method]
 
+    def _fast_eigenvalues(self, model: Model) -> bool:
+        """Closed-form eigenvalues (no LAPACK, so they may spread over devices)?"""
+        return self.method != "eigenvalues" and model.ndof in FAST_EIGENVALUES
+
     def _eigen_kernels(self, model: Model):
         """(eigenvalues, least_stable) per-point kernels: closed-form quartic roots
         for two-DOF models unless ``method="eigenvalues"`` (LAPACK)."""
-        if self.method != "eigenvalues" and model.ndof in FAST_EIGENVALUES:
+        if self._fast_eigenvalues(model):
             return FAST_EIGENVALUES[model.ndof]
         return pointwise.eigenvalues, pointwise.least_stable
 
@@ -140,14 +153,16 @@ class Options:
         mdl = _model(model)
         values, shape = mdl.resolve(params)
         with float64():
-            return batching.evaluate(self._eigen_kernels(mdl)[0], (mdl,), values, shape, self.chunk_size)
+            return batching.evaluate(self._eigen_kernels(mdl)[0], (mdl,), values, shape, self.chunk_size,
+                                     spread=self._fast_eigenvalues(mdl))
 
     def least_stable(self, model: str | Model, /, **params) -> LeastStable:
         """Growth rate (1/s), frequency (Hz) and damping ratio of the least-stable eigenvalue."""
         mdl = _model(model)
         values, shape = mdl.resolve(params)
         with float64():
-            g, f, z = batching.evaluate(self._eigen_kernels(mdl)[1], (mdl,), values, shape, self.chunk_size)
+            g, f, z = batching.evaluate(self._eigen_kernels(mdl)[1], (mdl,), values, shape, self.chunk_size,
+                                        spread=self._fast_eigenvalues(mdl))
         return LeastStable(g, f, z)
 
     def is_stable(self, model: str | Model, /, **params) -> np.ndarray:
@@ -168,12 +183,13 @@ class Options:
             # (~3% of random von Wagner points: growth rates between the
             # rounding tolerance and its kappa cap); the tiered indicator on
             # what is still open (~0 of von Wagner's points).
-            code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape, self.chunk_size))
+            code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape,
+                                              self.stability_chunk_size, spread=True))
             code = code.reshape(-1)
             open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
             if open_.size:
                 code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape,
-                                                self.chunk_size, at=open_)
+                                                self.stability_chunk_size, at=open_, spread=True)
                 open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
             if open_.size:
                 margin = batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size, at=open_)
@@ -215,10 +231,15 @@ class Options:
             # are searched again with the tiered indicator, as before.
             fast = (mdl, over, scan, log, self.search.rtol)
             value, status, changes, fallback = batching.evaluate(
-                critical_hurwitz.critical_point_hurwitz, fast, values, shape, self.chunk_size
+                critical_hurwitz.critical_point_hurwitz, fast, values, shape, self.chunk_size, spread=True
             )
-            value, status, changes = (np.array(x).reshape(-1) for x in (value, status, changes))
-            redo = np.flatnonzero(np.asarray(fallback).reshape(-1))
+            value, status, changes, fallback = (np.array(x).reshape(-1) for x in (value, status, changes, fallback))
+            slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
+            if slow.size:  # slow crossings: the same kernel with more ITP steps
+                v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
+                                                  self.chunk_size, at=slow, spread=True)
+                value[slow], status[slow], changes[slow], fallback[slow] = v, st, ch, fb
+            redo = np.flatnonzero(fallback != critical_hurwitz.FALLBACK_NONE)
             if redo.size:
                 v, st, ch = batching.evaluate(_critical_point, static, values, shape, self.chunk_size, at=redo)
                 value[redo], status[redo], changes[redo] = v, st, ch

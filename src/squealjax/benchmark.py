@@ -8,8 +8,10 @@ varied at once; the critical-speed rows drop Omega). Each row reports points
 per second in steady state (best of ``--reps`` calls after a first call),
 the compile time (first call minus steady state), the process's peak RSS
 after the row, and its accuracy against the LAPACK reference. Then two
-experiments: how to use both cores (XLA threading vs. two host devices with
-``pmap``), and JAX's persistent compilation cache (cold vs. warm process).
+experiments: how the public API scales from one core to all (pinned to one
+core, all cores on one JAX device, one device per core as squealjax sets up
+by default; see :mod:`squealjax.devices`), and JAX's persistent compilation
+cache (cold vs. warm process).
 The table is printed and written to JSON (``--out``).
 """
 
@@ -22,6 +24,7 @@ import math
 import os
 import platform
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -246,20 +249,24 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     mdl = sj.model("vonwagner")
     values, shape = mdl.resolve(points)
     fn = batching.compiled(quartic.hurwitz_class, mdl)
-    chunk = min(batching.DEFAULT_CHUNK_SIZE, n)
+    chunk = min(batching.CLASSIFICATION_CHUNK_SIZE, n)
     varying = {k: v for k, v in values.items() if v.ndim}
     fixed = {k: v for k, v in values.items() if not v.ndim}
+    devices = jax.local_devices()
     with jax.enable_x64(True):
-        pieces = [{k: jnp.asarray(v[s : s + chunk]) for k, v in varying.items()} for s in range(0, n - chunk + 1, chunk)]
-        fixed_j = {k: jnp.asarray(v) for k, v in fixed.items()}
+        # already on the devices they run on, dealt out in turn as batching.evaluate does
+        pieces = [(jax.device_put({k: v[s : s + chunk] for k, v in varying.items()}, devices[i % len(devices)]),
+                   jax.device_put(fixed, devices[i % len(devices)]))
+                  for i, s in enumerate(range(0, n - chunk + 1, chunk))]
 
         def kernel():
-            return [fn(p_, fixed_j) for p_ in pieces][-1].block_until_ready()
+            return jax.block_until_ready([fn(p_, f_) for p_, f_ in pieces])
 
         _, first, best = timed(kernel, reps)
     row("tier-1 classification kernel alone (device arrays)", "stability", chunk * len(pieces), first, best,
         accuracy={"open_fraction": tier_share["open_after_tier1"]},
-        note=f"jit(vmap) of quartic.hurwitz_class, chunks of {chunk}, no Python checks; open points not decided")
+        note=f"jit(vmap) of quartic.hurwitz_class, chunks of {chunk} over {len(devices)} device(s), "
+        "no Python checks or copies; open points not decided")
     row("squealjax is_stable (method='eigenvalues')", "stability", n, rfirst, rbest,
         note="LAPACK geev with eigenvectors (the reference rule); timed once")
 
@@ -274,7 +281,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     fast_static = (sj.model("vonwagner"), "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)
     with jax.enable_x64(True):
         flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast_static, cvalues, cshape)[3]
-    fallback_share = float(np.mean(flags))
+    fallback_share = float(np.mean(flags != critical_hurwitz.FALLBACK_NONE))
     a, b = res.value[:n_crit_ref], ref_res.value
     both = np.isfinite(a) & np.isfinite(b)
     rel = float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both]))) if both.any() else 0.0
@@ -316,69 +323,40 @@ def add_ratios(rows: list[dict]) -> None:
 # experiments in fresh processes: cores, compilation cache
 # ---------------------------------------------------------------------------
 WORKER_CONFIGS = {
-    "xla-default": {},
-    "one-thread": {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
-                   "taskset": "0"},
-    "two-devices-pmap": {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "pmap": "1"},
+    # pinned to one core: squealjax then makes one CPU device (devices.usable_cores)
+    "one-core": {"env": {}, "taskset": "0"},
+    # every core, one device: what XLA's own threading gives
+    "one-device": {"env": {"SQUEALJAX_CPU_DEVICES": "1"}},
+    # every core, one device per core, chunks dealt out in turn (the default)
+    "device-per-core": {"env": {}},
 }
 
 
-def worker(config: str, n: int, n_crit: int) -> dict:
-    """Steady-state is_stable and critical kernels in this process (see WORKER_CONFIGS)."""
+def worker(config: str, n: int, n_crit: int, reps: int = 3) -> dict:
+    """Steady-state public is_stable and critical_result in this process (see WORKER_CONFIGS)."""
     import jax
-    import jax.numpy as jnp
 
     import squealjax as sj
-    from squealjax.kernels import batching
 
     out = {"config": config, "devices": jax.device_count()}
-    use_pmap = os.environ.get("SQJ_BENCH_PMAP") == "1"
-    mdl = sj.model("vonwagner")
-    from squealjax.kernels import critical_hurwitz, quartic
-
-    search = sj.Options().search
-    for label, pts, point_fn, static in (
-        ("is_stable", make_points(n, seed=1), quartic.hurwitz_class, (mdl,)),
-        ("critical", make_points(n_crit, seed=2, omega=False), critical_hurwitz.critical_point_hurwitz,
-         (mdl, "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)),
+    points = make_points(n, seed=1)
+    cpoints = make_points(n_crit, seed=2, omega=False)
+    for label, call, count in (
+        ("is_stable", lambda: sj.is_stable("vonwagner", **points), n),
+        ("critical", lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), n_crit),
     ):
-        values, _ = mdl.resolve(pts, exclude=("Omega",) if label == "critical" else ())
-        fn = batching.compiled(point_fn, *static)
-        varying = {k: v for k, v in values.items() if v.ndim}
-        fixed = {k: jnp.asarray(v) for k, v in values.items() if not v.ndim}
-        total = len(next(iter(varying.values())))
-        chunk = min(16384 if label == "is_stable" else 4096, total - total % 2)
-        with jax.enable_x64(True):
-            if use_pmap:
-                pfn = jax.pmap(fn, in_axes=(0, None))
-                per = chunk // 2
-                pieces = [{k: jnp.asarray(v[s : s + chunk].reshape(2, per)) for k, v in varying.items()}
-                          for s in range(0, total - chunk + 1, chunk)]
-
-                def run():
-                    return jax.block_until_ready([pfn(p_, fixed) for p_ in pieces])
-            else:
-                pieces = [{k: jnp.asarray(v[s : s + chunk]) for k, v in varying.items()}
-                          for s in range(0, total - chunk + 1, chunk)]
-
-                def run():
-                    return jax.block_until_ready([fn(p_, fixed) for p_ in pieces])
-
-            _, first, best = timed(run, 3)
-        out[label] = {"points_per_s": chunk * len(pieces) / best, "compile_s": max(first - best, 0.0)}
+        _, first, best = timed(call, reps)
+        out[label] = {"points_per_s": count / best, "compile_s": max(first - best, 0.0)}
     return out
 
 
 def run_worker(config: str, n: int, n_crit: int) -> dict:
-    env = dict(os.environ)
     cfg = WORKER_CONFIGS[config]
-    if "XLA_FLAGS" in cfg:
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + cfg["XLA_FLAGS"]).strip()
-    if cfg.get("pmap"):
-        env["SQJ_BENCH_PMAP"] = "1"
-    cmd = _SELF + ["--worker", config, "--points", str(n),
-           "--critical-points", str(n_crit)]
+    env = {**os.environ, **cfg["env"]}
+    cmd = _SELF + ["--worker", config, "--points", str(n), "--critical-points", str(n_crit)]
     if cfg.get("taskset"):
+        if shutil.which("taskset") is None:
+            return {"config": config, "error": ["taskset not found (util-linux): cannot pin to one core"]}
         cmd = ["taskset", "-c", cfg["taskset"]] + cmd
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
@@ -506,7 +484,7 @@ def print_table(result: dict) -> None:
               f"{fmt(r.get('x_vmap_eigvals')):>8s} {fmt(r.get('x_numpy_bisection')):>8s} "
               f"{fmt(r.get('compile_s'), '.2f'):>9s} {r['peak_rss_mb']:7.0f}  {acc_s}")
     if result.get("cores_experiment"):
-        print("\nusing both cores (steady-state kernel points/s, fresh process each):")
+        print("\nusing every core (public API, steady-state points/s, fresh process each):")
         for r in result["cores_experiment"]:
             if "error" in r:
                 print(f"  {r['config']:18s} failed: {r['error']}")
@@ -514,7 +492,7 @@ def print_table(result: dict) -> None:
                 print(f"  {r['config']:18s} devices={r['devices']}  is_stable {r['is_stable']['points_per_s']:.3g}"
                       f"  critical {r['critical']['points_per_s']:.3g}")
         for label, ratio in (result.get("cores_ratio") or {}).items():
-            print(f"  2 cores / 1 core, {label}: {ratio:.2f}x")
+            print(f"  all cores / one core, {label}: {ratio:.2f}x")
     if result.get("cache_experiment"):
         print("\npersistent compilation cache (first call: compile + run, fresh process each):")
         for label, r in result["cache_experiment"].items():
@@ -538,9 +516,7 @@ def main(argv=None, default_out: str = "bench.json") -> int:
     args = ap.parse_args(argv)
 
     if args.worker:
-        if os.environ.get("SQJ_BENCH_PMAP") == "1":
-            import jax  # noqa: F401  (XLA_FLAGS must be read before the backend starts)
-        print(json.dumps(worker(args.worker, args.points, args.critical_points)))
+        print(json.dumps(worker(args.worker, args.points, args.critical_points, args.reps)))
         return 0
     if args.cache_worker:
         print(json.dumps(cache_worker()))
@@ -564,13 +540,13 @@ def main(argv=None, default_out: str = "bench.json") -> int:
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     if not args.no_experiments:
         print("  cores experiment ...", flush=True)
-        result["cores_experiment"] = [run_worker(c, min(args.points, 1 << 20), min(args.critical_points, 1 << 14))
+        result["cores_experiment"] = [run_worker(c, min(args.points, 1 << 20), min(args.critical_points, 1 << 16))
                                       for c in WORKER_CONFIGS]
         ok = {r["config"]: r for r in result["cores_experiment"] if "error" not in r}
-        if "one-thread" in ok:
+        if "one-core" in ok:
             result["cores_ratio"] = {
-                f"{kernel} ({cfg})": ok[cfg][kernel]["points_per_s"] / ok["one-thread"][kernel]["points_per_s"]
-                for cfg in ("xla-default", "two-devices-pmap") if cfg in ok for kernel in ("is_stable", "critical")
+                f"{kernel} ({cfg})": ok[cfg][kernel]["points_per_s"] / ok["one-core"][kernel]["points_per_s"]
+                for cfg in ("one-device", "device-per-core") if cfg in ok for kernel in ("is_stable", "critical")
             }
         print("  compilation-cache experiment ...", flush=True)
         result["cache_experiment"] = run_cache_experiment()

@@ -4,10 +4,14 @@ Points are processed in chunks whose size is a power of two up to
 ``chunk_size``, so a handful of compiled shapes serve every request; the last
 chunk is padded by repeating its final valid point (valid parameters, so no
 NaN or out-of-range value is ever traced) and the padding is dropped.
+Chunks of LAPACK-free kernels are dealt out to the CPU devices in turn
+(:mod:`squealjax.devices`: one per core), so all cores compute (see
+:func:`evaluate`'s ``spread``).
 """
 
 from __future__ import annotations
 
+import collections
 import functools
 from collections.abc import Callable, Mapping
 
@@ -15,11 +19,14 @@ import jax
 import numpy as np
 
 from squealjax._precision import float64
+from squealjax.devices import IN_FLIGHT_PER_DEVICE, compute_devices
 
 #: Default number of points per compiled chunk: large enough to amortise the
 #: dispatch overhead, small enough that a chunk's intermediates stay in cache
 #: and in memory (a critical-speed chunk holds chunk_size x scan_points flags).
 DEFAULT_CHUNK_SIZE = 1 << 14
+#: Default chunk of the stability classification (see ``Options.stability_chunk_size``).
+CLASSIFICATION_CHUNK_SIZE = 1 << 16
 
 
 @functools.lru_cache(maxsize=256)
@@ -41,15 +48,30 @@ def padded_size(n: int, chunk_size: int) -> int:
     return min(size, chunk_size) if n > 0 else 1
 
 
-def run_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mapping[str, np.ndarray], size: int):
-    """Evaluate compiled ``fn`` on 1-D ``varying`` arrays (at least one, all of
-    length n <= ``size``), padding to ``size``; returns numpy outputs of length n."""
+def dispatch_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mapping[str, np.ndarray], size: int,
+                   device=None):
+    """Start compiled ``fn`` on 1-D ``varying`` arrays (at least one, all of
+    length n <= ``size``), padded to ``size``, on ``device`` (None: the
+    default one). Returns ``(n, outputs)`` with the outputs still computing
+    (JAX dispatches asynchronously): :func:`collect` waits for them."""
     n = len(next(iter(varying.values())))
     pad = size - n
     batch = {k: np.concatenate([v, np.repeat(v[-1:], pad)]) if pad else v for k, v in varying.items()}
     with float64():
-        out = fn(batch, dict(fixed))
+        if device is not None:
+            batch = jax.device_put(batch, device)
+        return n, fn(batch, dict(fixed))
+
+
+def collect(pending) -> object:
+    """Numpy outputs of a :func:`dispatch_chunk`, padding dropped."""
+    n, out = pending
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
+
+
+def run_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mapping[str, np.ndarray], size: int):
+    """:func:`dispatch_chunk` and :func:`collect` in one (default device)."""
+    return collect(dispatch_chunk(fn, varying, fixed, size))
 
 
 def evaluate(
@@ -59,6 +81,7 @@ def evaluate(
     shape: tuple[int, ...],
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     at: np.ndarray | None = None,
+    spread: bool = False,
 ):
     """Evaluate ``point_fn(*static, point_params)`` at every point of ``shape``.
 
@@ -70,6 +93,13 @@ def evaluate(
         chunk_size: maximum points per compiled call.
         at: optional int array of flat (C-order) indices into ``shape``:
             evaluate only those points (a fast kernel's fallback); non-empty.
+        spread: deal the chunks out to all CPU devices, so they run side by
+            side. Only for kernels without LAPACK calls: jaxlib's batched
+            LAPACK kernels (``eig``, ...) split their batch over XLA's
+            intra-op thread pool and wait for it, so two of them running at
+            once on two devices can hold every pool thread while waiting
+            (observed: ``dgeev`` on a 2-thread pool, a deadlock).
+            ``tests/test_devices.py`` checks the spread kernels' jaxprs.
 
     Returns:
         The kernel's outputs as numpy arrays of shape ``shape + per-point
@@ -89,9 +119,23 @@ def evaluate(
         name = next(iter(fixed))
         varying_full = {name: fixed.pop(name).reshape(1)}
     size = padded_size(total, chunk_size)
-    pieces = []
-    for start in range(0, total, size):
+    starts = range(0, total, size)
+    # Several chunks: dealt out to the CPU devices (one per core, see
+    # squealjax.devices) in turn, a few in flight per device, so the cores
+    # compute side by side while this thread pads and copies the next ones.
+    # One chunk stays on the default device (a second device would compile
+    # the kernel once more for nothing).
+    # Kernels that are not spread keep one chunk in flight: independent
+    # computations may run at once even on one device, which is what
+    # jaxlib's LAPACK kernels must not do (see ``spread``).
+    devices = compute_devices() if spread and len(starts) > 1 else [None]
+    window = IN_FLIGHT_PER_DEVICE * len(devices) if spread else 1
+    pieces, in_flight = [], collections.deque()
+    for i, start in enumerate(starts):
         chunk = {k: v[start : start + size] for k, v in varying_full.items()}
-        pieces.append(run_chunk(fn, chunk, fixed, size))
+        in_flight.append(dispatch_chunk(fn, chunk, fixed, size, devices[i % len(devices)]))
+        if len(in_flight) >= window:
+            pieces.append(collect(in_flight.popleft()))
+    pieces.extend(collect(p) for p in in_flight)
     out = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *pieces)
     return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), out)

@@ -45,11 +45,13 @@ value's minimum of four ratios is found by cross-multiplication with one
 division, and ``kappa_hat`` (complex arithmetic, two more divisions) is left
 out of the loop (measured together: 0.24 -> 1.2M points/s).
 
-Fallback. A point is flagged (``fallback = True``) where this answer cannot be
+Fallback. A point is flagged (``fallback != 0``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
 a crossing with ``kappa_hat > 1 + KAPPA_SLACK`` (e.g. every undamped
 coalescence, where kappa is unbounded), a bracket whose ends do not have
-opposite signs, or ITP not converging in :data:`ITP_STEPS` steps.
+opposite signs, or ITP not converging in :data:`ITP_STEPS` steps (these
+are first rerun by :func:`critical_point_hurwitz_long`, the same kernel with
+:data:`LONG_ITP_STEPS` steps).
 :meth:`squealjax.Options.critical_result` reruns flagged points with the
 reference search on the tiered indicator. The kernel itself never raises.
 """
@@ -82,12 +84,26 @@ NOISE_LEVEL = 4.0
 #: ITP's ``n0`` (extra steps allowed over bisection's count) and ``kappa2``.
 ITP_SLACK = 1
 ITP_POWER = 2.0
-#: ITP steps per point: von Wagner's crossings converge in 5-15 (mean 8.5,
-#: 65536 random points, rtol 1e-12); slower ones are flagged for the fallback.
-#: Vmapped, every point runs all of them (each ~30 ns of the ~0.8 us a point costs).
-ITP_STEPS = 16
+#: Why a point is flagged (the kernel's fourth output, int8): not at all;
+#: for the reference search (rounding band, ill-conditioned crossing, bad
+#: bracket); ITP not converged in the steps given (rerun with more).
+FALLBACK_NONE, FALLBACK_REFERENCE, FALLBACK_STEPS = 0, 1, 2
+#: ITP steps per point in the first pass: vmapped, every point runs all of
+#: them (~19 ns each per point), so the count is what von Wagner's crossings
+#: need: at most 7-8 on 65536 random points (rtol 1e-10 and 1e-12; the
+#: noise stop ends most searches), 41% of them unconverged after 6.
+ITP_STEPS = 10
+#: Steps of the second pass (:func:`critical_point_hurwitz_long`), which
+#: :meth:`squealjax.Options.critical_result` runs on the points the first
+#: one flags: more than bisection needs for a 128-point scan bracket to
+#: 1e-12 (~37), so only the flags with other reasons remain.
+LONG_ITP_STEPS = 48
 
-__all__ = ["ITP_POWER", "ITP_SLACK", "ITP_STEPS", "KAPPA_SLACK", "NOISE_LEVEL", "critical_point_hurwitz"]
+__all__ = [
+    "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
+    "KAPPA_SLACK", "LONG_ITP_STEPS", "NOISE_LEVEL",
+    "critical_point_hurwitz", "critical_point_hurwitz_long",
+]
 
 
 def _node(model, over, params, x):
@@ -124,7 +140,7 @@ def _kappa_hat(model, over, params, x):
     return jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
 
 
-def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
+def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None):
     """Critical value of ``over`` at one point of a two-DOF model.
 
     Args:
@@ -136,12 +152,16 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
             ``b - a <= rtol * |b|`` (False).
         rtol: relative width of the final bracket.
         params: the point's other parameters, scalars.
+        steps: ITP steps (None: :data:`ITP_STEPS`); a point not converged
+            after them is flagged.
 
     Returns:
         ``(value, status, changes, fallback)``: as
         :func:`squealjax.kernels.critical.critical_point` (float64, int8,
-        int32), plus bool ``fallback``: rerun this point with the reference
-        search (see the module docstring).
+        int32), plus int8 ``fallback``: :data:`FALLBACK_NONE` (trusted),
+        :data:`FALLBACK_REFERENCE` (rerun with the reference search, see the
+        module docstring) or :data:`FALLBACK_STEPS` (ITP did not converge in
+        ``steps``: rerun with more).
     """
     scan = jnp.asarray(scan, dtype=jnp.float64)
     size = scan.shape[0]
@@ -219,10 +239,19 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params):
     # without a valid bracket start converged.
     start_b = jnp.where(ordered & crossing, b, a)
     init = (jax.lax.complex(a, start_b), jax.lax.complex(fa, fb), half_width * 2.0 ** (steps_half + ITP_SLACK))
-    ab, _, _ = jax.lax.fori_loop(0, ITP_STEPS, itp_step, init)
+    ab, _, _ = jax.lax.fori_loop(0, ITP_STEPS if steps is None else steps, itp_step, init)
     a, b = ab.real, ab.imag
     converged = b - a <= 2.0 * half_width * (1.0 + 1e-12)
-    kappa = _kappa_hat(model, over, params, (b))
-    value = jnp.where(crossing, (b), jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
-    trusted = ~band & (~crossing | (ordered & converged & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
-    return value, status, changes, ~trusted
+    kappa = _kappa_hat(model, over, params, b)
+    value = jnp.where(crossing, b, jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
+    vouched = ~band & (~crossing | (ordered & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
+    fallback = jnp.where(~vouched, FALLBACK_REFERENCE,
+                         jnp.where(crossing & ~converged, FALLBACK_STEPS, FALLBACK_NONE))
+    return value, status, changes, fallback.astype(jnp.int8)
+
+
+def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
+    """:func:`critical_point_hurwitz` with :data:`LONG_ITP_STEPS` steps: the
+    second pass on the points the first one flags (slow crossings converge
+    here; the other reasons to flag stay flagged)."""
+    return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS)

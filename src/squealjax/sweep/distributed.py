@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from squealjax import compilation_cache
+from squealjax import compilation_cache, devices
 from squealjax.errors import ResultFileError, SquealjaxError, UnknownModelError
 from squealjax.io.hdf5 import ResultWriter
 from squealjax.sweep import grid
@@ -89,9 +89,11 @@ def compilation_cache_dir() -> str | None:
 def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> dict[str, str]:
     """Environment for squealjax worker processes (``LocalCluster(env=...)``).
 
-    ``XLA_FLAGS`` limits XLA's CPU kernels to one intra-op thread (one worker =
-    one core) unless ``single_thread`` is False, and ``SQUEALJAX_COMPILATION_CACHE``
-    points every worker at the same persistent compilation cache.
+    ``XLA_FLAGS`` limits XLA's CPU kernels to one intra-op thread and
+    ``SQUEALJAX_CPU_DEVICES`` to one CPU device (one worker = one core; see
+    :mod:`squealjax.devices`) unless ``single_thread`` is False, and
+    ``SQUEALJAX_COMPILATION_CACHE`` points every worker at the same
+    persistent compilation cache.
     """
     env: dict[str, str] = {}
     cache = cache_dir if cache_dir is not None else compilation_cache_dir()
@@ -102,6 +104,7 @@ def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> d
             if not any(f.split("=")[0] == flag.split("=")[0] for f in flags):
                 flags.append(flag)
         env["XLA_FLAGS"] = " ".join(flags)
+        env[devices.ENV] = "1"
         for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[name] = "1"
     return env

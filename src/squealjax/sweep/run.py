@@ -7,6 +7,10 @@ dropped before writing. Kernels are called through the public API
 (:class:`squealjax.Options`), so a sweep's numbers are exactly those of
 ``squealjax.critical`` / ``eigenvalues`` at the same points.
 
+Each chunk is computed in one part per CPU device (one device per core, see
+:mod:`squealjax.devices`), which the LAPACK-free kernels (the two-DOF fast
+paths) run side by side, so one chunk keeps every core busy.
+
 Compute and I/O overlap: while the main thread computes chunk i (JAX releases
 the GIL), one writer thread writes chunk i-1, and at most one chunk waits in
 memory, so peak memory is a few chunks whatever the sweep's size.
@@ -26,6 +30,7 @@ import numpy as np
 
 from squealjax import __version__
 from squealjax.analysis import Options
+from squealjax.devices import compute_devices
 from squealjax.errors import SquealjaxError
 from squealjax.io.hdf5 import Dataset, Layout, ResultWriter
 from squealjax.kernels import state
@@ -80,9 +85,25 @@ def padded_size(spec: SweepSpec) -> int:
     return grid.chunk_capacity(spec.shape, spec.chunk_size)
 
 
+#: A sweep chunk is split over the CPU devices only where each part keeps
+#: at least this many points (smaller calls are dominated by their overhead).
+MIN_DEVICE_CHUNK = 1024
+
+
+def kernel_chunk_size(size: int) -> int:
+    """Points per kernel call for sweep chunks of ``size`` points: the chunk
+    split evenly over the CPU devices (:mod:`squealjax.devices`), so that one
+    sweep chunk keeps every core busy."""
+    devices = len(compute_devices())
+    if devices > 1 and size >= devices * MIN_DEVICE_CHUNK:
+        return -(-size // devices)
+    return size
+
+
 def options_for(spec: SweepSpec) -> Options:
     search = spec.critical.search if spec.critical else Options().search
-    return Options(search=search, chunk_size=padded_size(spec), method=spec.method)
+    kernel = kernel_chunk_size(padded_size(spec))
+    return Options(search=search, chunk_size=kernel, stability_chunk_size=kernel, method=spec.method)
 
 
 def layout_for(spec: SweepSpec) -> Layout:
@@ -192,12 +213,13 @@ def compute_chunk(spec: SweepSpec, opts: Options, values: dict[str, np.ndarray],
     """Run the requested outputs on one chunk's flat point values.
 
     ``values`` maps axis and derived names to 1-D arrays of equal length
-    ``<= opts.chunk_size``; they are padded to ``opts.chunk_size`` so every
-    chunk uses one compiled shape. Returns ``{dataset path: array of shape}``.
+    ``<= padded_size(spec)``; they are padded to that size so every chunk
+    uses the same compiled shapes (``opts`` from :func:`options_for`).
+    Returns ``{dataset path: array of shape}``.
     """
     n = len(next(iter(values.values())))
     names = set(spec.model_obj.parameter_names)
-    point = grid.pad_points({k: v for k, v in values.items() if k in names}, opts.chunk_size)
+    point = grid.pad_points({k: v for k, v in values.items() if k in names}, padded_size(spec))
     params = {**{k: np.float64(v) for k, v in spec.params.items()}, **point}
     out: dict[str, np.ndarray] = {}
 

@@ -1,0 +1,84 @@
+"""One JAX CPU device per core, so that chunked kernels keep every core busy.
+
+XLA's CPU backend runs the elementwise loops of one computation on about one
+core (measured on 2 cores: 1.1-1.35x a single pinned core), while two
+computations on two CPU devices run side by side. So importing squealjax
+asks JAX for one CPU device per usable core (``jax_num_cpu_devices``), and
+:func:`squealjax.kernels.batching.evaluate` deals its chunks out to the
+devices in turn, with a few in flight per device (critical speeds on 2
+cores: 1.5-1.9x one core, measured by ``squealjax bench``). Every device
+runs the same compiled code on the same CPU, so results do not depend on
+which device a chunk ran on (a test compares 1 and 2 devices bit for bit).
+
+The choice is the caller's where they made one: ``SQUEALJAX_CPU_DEVICES=n``
+(``1``: a single device, as plain JAX), or JAX's own ``jax_num_cpu_devices``
+/ ``XLA_FLAGS=--xla_force_host_platform_device_count=n`` set before
+squealjax is imported. JAX reads the setting when its backends start, so it
+cannot change once any JAX computation has run in the process: squealjax
+then uses whatever devices exist.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+from squealjax.errors import SquealjaxError
+
+#: Environment variable: number of CPU devices to ask JAX for.
+ENV = "SQUEALJAX_CPU_DEVICES"
+#: Chunks in flight per device: one running, one being prepared and
+#: dispatched (more measured no faster and holds more memory).
+IN_FLIGHT_PER_DEVICE = 2
+
+__all__ = ["ENV", "IN_FLIGHT_PER_DEVICE", "compute_devices", "configure", "usable_cores"]
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, e.g. under ``taskset``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def requested_devices() -> int | None:
+    """The device count asked for by :data:`ENV`, or None if it is unset."""
+    raw = os.environ.get(ENV, "").strip()
+    if not raw:
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise SquealjaxError(
+            f"{ENV}={raw!r} is not a positive integer; set it to the number of CPU devices "
+            f"(e.g. {ENV}=1 for a single device), or unset it for one per core"
+        )
+    return n
+
+
+def configure() -> int | None:
+    """Ask JAX for one CPU device per usable core, unless the caller chose.
+
+    Returns the count set, or None where nothing was changed (the caller's
+    own setting, or JAX's backends already running)."""
+    n = requested_devices()
+    if n is None:
+        if jax.config.jax_num_cpu_devices != -1:
+            return None
+        if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+            return None
+        n = usable_cores()
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # backends already started: keep what exists
+        return None
+    return n
+
+
+def compute_devices() -> list:
+    """The devices chunks are dealt out to: the default backend's local devices."""
+    return jax.local_devices()

@@ -1,0 +1,197 @@
+"""One CPU device per core (squealjax.devices) and chunks dealt out to them.
+
+JAX fixes its device count when its backends start, once per process, so the
+device counts are compared in subprocesses."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import squealjax as sj
+from squealjax import devices
+from squealjax.devices import ENV
+from squealjax.sweep import run as sweep_run
+
+# Writes results of several chunks (chunk_size 512 -> 6 chunks) and the
+# devices each chunk ran on to an npz file.
+SCRIPT = textwrap.dedent(
+    """
+    import sys, numpy as np, jax
+    import squealjax as sj
+    from squealjax.kernels import batching
+    seen = []
+    dispatch = batching.dispatch_chunk
+    def recording(fn, varying, fixed, size, device=None):
+        n, out = dispatch(fn, varying, fixed, size, device)
+        seen.append(next(iter(jax.tree_util.tree_leaves(out))).devices().pop().id)
+        return n, out
+    batching.dispatch_chunk = recording
+    rng = np.random.default_rng(7)
+    n = 3000
+    p = dict(k=rng.uniform(1e6, 1e7, n), mu=rng.uniform(0.2, 0.8, n), N0=rng.uniform(1e3, 5e3, n))
+    opts = sj.Options(chunk_size=512, stability_chunk_size=512)
+    res = opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    lam = opts.eigenvalues("vonwagner", Omega=rng.uniform(1.0, 100.0, n), **p)
+    stable = opts.is_stable("vonwagner", Omega=rng.uniform(1.0, 100.0, n), **p)
+    # LAPACK kernels stay on one device (two at once can deadlock jaxlib's thread pool)
+    lapack = sj.Options(chunk_size=512, method="eigenvalues").is_stable("vonwagner", Omega=50.0, **p)
+    assert (lapack == opts.is_stable("vonwagner", Omega=50.0, **p)).all()
+    np.savez(sys.argv[1], value=res.value, status=res.status, changes=res.changes, lam=lam, stable=stable,
+             devices=np.array(seen), count=jax.device_count())
+    """
+)
+
+
+def _run(env_value, tmp_path, name, extra=()):
+    out = tmp_path / f"{name}.npz"
+    env = {**os.environ, ENV: env_value}
+    proc = subprocess.run([*extra, sys.executable, "-c", SCRIPT, str(out)], env=env, capture_output=True,
+                          text=True, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return dict(np.load(out))
+
+
+def test_results_are_identical_on_one_and_two_devices(tmp_path):
+    one = _run("1", tmp_path, "one")
+    two = _run("2", tmp_path, "two")
+    assert int(one["count"]) == 1 and int(two["count"]) == 2
+    assert set(one["devices"].tolist()) == {0}
+    # chunks dealt out in turn: both devices ran some, of every kernel
+    assert set(two["devices"].tolist()) == {0, 1}
+    for key in ("value", "status", "changes", "lam", "stable"):
+        np.testing.assert_array_equal(one[key], two[key], err_msg=key)  # bit for bit: same code, same CPU
+    assert np.isfinite(one["value"]).sum() > 100  # the comparison covers real crossings
+
+
+def test_single_chunk_stays_on_the_default_device(monkeypatch):
+    used = []
+    from squealjax.kernels import batching
+
+    dispatch = batching.dispatch_chunk
+
+    def recording(fn, varying, fixed, size, device=None):
+        used.append(device)
+        return dispatch(fn, varying, fixed, size, device)
+
+    monkeypatch.setattr(batching, "dispatch_chunk", recording)
+    sj.is_stable("vonwagner", k=np.linspace(1e6, 1e7, 100))
+    assert used == [None]  # one chunk: no second device, so no second compilation
+
+
+def test_pinned_to_one_core_gives_one_device(tmp_path):
+    if shutil.which("taskset") is None:
+        pytest.skip("taskset (util-linux) not installed")
+    code = "import json, jax, squealjax; print(json.dumps(jax.device_count()))"
+    env = {k: v for k, v in os.environ.items() if k != ENV}
+    proc = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == 1
+
+
+def test_callers_choice_is_kept():
+    code = ("import jax; jax.config.update('jax_num_cpu_devices', 3); import squealjax; "
+            "print(jax.device_count())")
+    env = {k: v for k, v in os.environ.items() if k != ENV}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().splitlines()[-1] == "3"
+
+
+@pytest.mark.parametrize("bad", ["0", "-2", "two", "1.5"])
+def test_bad_device_count_is_a_clear_error(bad):
+    env = {**os.environ, ENV: bad}
+    proc = subprocess.run([sys.executable, "-c", "import squealjax"], env=env, capture_output=True, text=True,
+                          check=False)
+    assert proc.returncode != 0
+    assert f"{ENV}={bad!r} is not a positive integer" in proc.stderr
+    assert "unset it for one per core" in proc.stderr
+
+
+def test_requested_devices_parses(monkeypatch):
+    monkeypatch.setenv(ENV, " 4 ")
+    assert devices.requested_devices() == 4
+    monkeypatch.delenv(ENV)
+    assert devices.requested_devices() is None
+    assert devices.usable_cores() >= 1
+
+
+def test_sweep_chunks_are_split_over_the_devices(monkeypatch):
+    monkeypatch.setattr(sweep_run, "compute_devices", lambda: ["cpu:0", "cpu:1"])
+    assert sweep_run.kernel_chunk_size(65536) == 32768
+    assert sweep_run.kernel_chunk_size(4001) == 2001  # every point in one of the two parts
+    assert sweep_run.kernel_chunk_size(1500) == 1500  # parts under MIN_DEVICE_CHUNK: not split
+    monkeypatch.setattr(sweep_run, "compute_devices", lambda: ["cpu:0"])
+    assert sweep_run.kernel_chunk_size(65536) == 65536
+
+
+@pytest.mark.parametrize("name", ["chunk_size", "stability_chunk_size"])
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True, "64"])
+def test_chunk_sizes_are_checked(name, bad):
+    with pytest.raises(sj.ParameterError, match=f"{name} must be a positive integer"):
+        sj.Options(**{name: bad})
+
+
+def test_dask_workers_get_one_device_each():
+    from squealjax.sweep.distributed import worker_env
+
+    assert worker_env("off")[ENV] == "1"  # one worker per core, so one device per worker
+    assert ENV not in worker_env("off", single_thread=False)
+
+
+# jaxlib primitives that run LAPACK (batched over XLA's intra-op thread pool)
+LAPACK_PRIMITIVES = {"eig", "eigh", "lu", "lu_pivots_to_permutation", "qr", "householder_product", "svd",
+                     "schur", "hessenberg", "tridiagonal", "tridiagonal_solve", "cholesky", "triangular_solve"}
+
+
+def _primitives(jaxpr, found=None):
+    """Names of every primitive in ``jaxpr`` and the jaxprs nested in its equations."""
+    import jax
+    import jax.extend.core
+
+    found = set() if found is None else found
+    for eqn in jaxpr.eqns:
+        found.add(eqn.primitive.name)
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    _primitives(sub.jaxpr, found)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    _primitives(sub, found)
+    return found
+
+
+def _kernel_primitives(point_fn, static, model, exclude=()):
+    import jax
+    import jax.extend.core
+
+    from squealjax.kernels import batching
+
+    values, _ = model.resolve({}, exclude=exclude)
+    name = next(iter(values))  # any parameter, varied over a batch of four (only traced)
+    fixed = {k: v for k, v in values.items() if k != name}
+    varying = {name: np.full(4, float(values[name]))}
+    with jax.enable_x64(True):
+        return _primitives(jax.make_jaxpr(batching.compiled(point_fn, *static))(varying, fixed).jaxpr)
+
+
+@pytest.mark.parametrize("name", ["vonwagner", "popp", "shin", "hoffmann"])
+def test_spread_kernels_call_no_lapack(name):
+    from squealjax.kernels import critical_hurwitz, pointwise, quartic
+
+    mdl = sj.model(name)
+    # the walk finds LAPACK where it is: the reference kernel
+    assert "eig" in _kernel_primitives(pointwise.eigenvalues, (mdl,), mdl)
+    for fn in (quartic.hurwitz_class, quartic.hurwitz_class_1b, quartic.eigenvalues, quartic.least_stable):
+        assert not LAPACK_PRIMITIVES & _kernel_primitives(fn, (mdl,), mdl), fn.__name__
+    over = next(p for p in ("Omega", "mu", "alpha") if p in mdl.parameter_names)
+    scan = tuple(float(x) for x in sj.Options().search.scan(1e-2, 1e4))
+    prims = _kernel_primitives(critical_hurwitz.critical_point_hurwitz, (mdl, over, scan, True, 1e-10), mdl,
+                               exclude=(over,))
+    assert not LAPACK_PRIMITIVES & prims
