@@ -195,3 +195,19 @@ def test_spread_kernels_call_no_lapack(name):
     prims = _kernel_primitives(critical_hurwitz.critical_point_hurwitz, (mdl, over, scan, True, 1e-10), mdl,
                                exclude=(over,))
     assert not LAPACK_PRIMITIVES & prims
+
+
+def test_chunks_are_handed_to_jax_aligned():
+    # JAX takes a 64-byte aligned host array without copying (it aliases it);
+    # an unaligned one it copies slowly, so batching aligns its chunks first
+    from squealjax.kernels import batching
+
+    raw = np.arange(1001, dtype=np.float64)
+    shifted = raw[1:] if raw[1:].ctypes.data % batching.ALIGNMENT else raw[2:]
+    out = batching._aligned(shifted)
+    assert out.ctypes.data % batching.ALIGNMENT == 0 and out is not shifted
+    np.testing.assert_array_equal(out, shifted)
+    assert batching._aligned(out) is out
+    strided = batching._aligned(raw[::3])
+    assert strided.flags.c_contiguous and strided.ctypes.data % batching.ALIGNMENT == 0
+    np.testing.assert_array_equal(strided, raw[::3])

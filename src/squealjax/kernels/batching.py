@@ -48,6 +48,24 @@ def padded_size(n: int, chunk_size: int) -> int:
     return min(size, chunk_size) if n > 0 else 1
 
 
+#: Host buffers JAX can take without its slow copy: on the CPU an aligned
+#: numpy array is taken over almost for free (512 KB: 39 us), an unaligned
+#: one is copied at ~3.5 GB/s (150 us), longer than the stability kernel
+#: needs for those points.
+ALIGNMENT = 64
+
+
+def _aligned(v: np.ndarray) -> np.ndarray:
+    """``v`` itself if C-contiguous and :data:`ALIGNMENT`-aligned, else an aligned copy."""
+    if v.flags.c_contiguous and v.ctypes.data % ALIGNMENT == 0:
+        return v
+    raw = np.empty(v.nbytes + ALIGNMENT, dtype=np.uint8)
+    offset = (-raw.ctypes.data) % ALIGNMENT
+    out = raw[offset : offset + v.nbytes].view(v.dtype).reshape(v.shape)
+    out[...] = v
+    return out
+
+
 def dispatch_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mapping[str, np.ndarray], size: int,
                    device=None):
     """Start compiled ``fn`` on 1-D ``varying`` arrays (at least one, all of
@@ -56,11 +74,11 @@ def dispatch_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mappi
     (JAX dispatches asynchronously): :func:`collect` waits for them."""
     n = len(next(iter(varying.values())))
     pad = size - n
-    batch = {k: np.concatenate([v, np.repeat(v[-1:], pad)]) if pad else v for k, v in varying.items()}
+    batch = {k: _aligned(np.concatenate([v, np.repeat(v[-1:], pad)]) if pad else v) for k, v in varying.items()}
     with float64():
         if device is not None:
             batch = jax.device_put(batch, device)
-        return n, fn(batch, dict(fixed))
+        return n, fn(batch, fixed if device is not None else dict(fixed))
 
 
 def collect(pending) -> object:
@@ -130,10 +148,16 @@ def evaluate(
     # jaxlib's LAPACK kernels must not do (see ``spread``).
     devices = compute_devices() if spread and len(starts) > 1 else [None]
     window = IN_FLIGHT_PER_DEVICE * len(devices) if spread else 1
+    if devices[0] is not None:  # the scalars, placed once per device (not once per chunk: 30 us each)
+        with float64():
+            fixed_on = {d: jax.device_put(dict(fixed), d) for d in devices}
+    else:
+        fixed_on = {None: fixed}
     pieces, in_flight = [], collections.deque()
     for i, start in enumerate(starts):
         chunk = {k: v[start : start + size] for k, v in varying_full.items()}
-        in_flight.append(dispatch_chunk(fn, chunk, fixed, size, devices[i % len(devices)]))
+        device = devices[i % len(devices)]
+        in_flight.append(dispatch_chunk(fn, chunk, fixed_on[device], size, device))
         if len(in_flight) >= window:
             pieces.append(collect(in_flight.popleft()))
     pieces.extend(collect(p) for p in in_flight)
