@@ -147,16 +147,29 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
     rng = np.random.default_rng(9)
     p = R.random_params("vonwagner", rng, 512, exclude=("Omega",))
     normal = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    # points handed to each kernel by the API
+    handed = {}
+    evaluate = batching.evaluate
+
+    def counting(point_fn, static, values, shape, chunk_size=batching.DEFAULT_CHUNK_SIZE, at=None, **kw):
+        handed[point_fn.__name__] = handed.get(point_fn.__name__, 0) + (len(at) if at is not None else -1)
+        return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
+
     monkeypatch.setattr(critical_hurwitz, "ITP_STEPS", 3)
     batching.compiled.cache_clear()  # ITP_STEPS is read when the kernel is traced
     try:
         _, status, _, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p)
         crossing = status == sj.Status.CROSSING
-        assert (fallback[crossing] == critical_hurwitz.FALLBACK_STEPS).mean() > 0.5
+        slow = int((fallback == critical_hurwitz.FALLBACK_STEPS).sum())
+        assert slow > 0.5 * crossing.sum()
         assert not (fallback[~crossing] == critical_hurwitz.FALLBACK_STEPS).any()
+        monkeypatch.setattr(batching, "evaluate", counting)
         two_pass = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     finally:
         batching.compiled.cache_clear()
+    # the slow points went to the long kernel, and none of them on to the reference search
+    assert handed["critical_point_hurwitz_long"] == slow
+    assert handed.get("_critical_point", 0) == int((fallback == critical_hurwitz.FALLBACK_REFERENCE).sum())
     np.testing.assert_array_equal(two_pass.status, normal.status)
     np.testing.assert_array_equal(two_pass.changes, normal.changes)
     np.testing.assert_allclose(two_pass.value, normal.value, rtol=1e-10)
@@ -212,24 +225,26 @@ def test_no_recompilation_on_later_chunks():
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         opts = sj.Options(chunk_size=128, stability_chunk_size=128)
-        # two chunks: one chunk shape, compiled once for each CPU device they are dealt out to
+        # as many chunks as CPU devices (at least two): one chunk shape,
+        # compiled once for each device the chunks are dealt out to
+        warm = max(2, len(jax.devices()))
         # (pad stiffness and friction on a grid: no point the fast kernel
         # hands to another search, which would compile that search)
         def grid(n):
             return {"k": np.linspace(2e6, 8e6, n), "mu": np.linspace(0.3, 0.8, n)}
 
-        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **grid(2 * 128))
+        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **grid(warm * 128))
         first = len(compiles)
         assert first >= 1
-        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **grid(5 * 128 - 3))  # 5 chunks, last padded
+        opts.critical_result("vonwagner", "Omega", 0.5, 2e3, **grid((warm + 3) * 128 - 3))  # last padded
         assert len(compiles) == first
         # (slow speeds: every point decided by tier 1, so no data-dependent later stage)
         def slow(n):
             return {**grid(n), "Omega": np.linspace(1.0, 10.0, n)}
 
-        opts.is_stable("vonwagner", **slow(3 * 128 - 1))
+        opts.is_stable("vonwagner", **slow(warm * 128 - 1))
         after = len(compiles)
-        opts.is_stable("vonwagner", **slow(4 * 128 - 5))
+        opts.is_stable("vonwagner", **slow((warm + 2) * 128 - 5))
         assert len(compiles) == after
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)

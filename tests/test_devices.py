@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import numpy as np
 import pytest
 
@@ -25,13 +26,19 @@ SCRIPT = textwrap.dedent(
     import sys, numpy as np, jax
     import squealjax as sj
     from squealjax.kernels import batching
-    seen = []
-    dispatch = batching.dispatch_chunk
+    seen, kernel = {}, [None]
+    dispatch, evaluate = batching.dispatch_chunk, batching.evaluate
     def recording(fn, varying, fixed, size, device=None):
         n, out = dispatch(fn, varying, fixed, size, device)
-        seen.append(next(iter(jax.tree_util.tree_leaves(out))).devices().pop().id)
+        seen.setdefault(kernel[-1], set()).add(next(iter(jax.tree_util.tree_leaves(out))).devices().pop().id)
         return n, out
-    batching.dispatch_chunk = recording
+    def named(point_fn, *args, **kwargs):  # which kernel each chunk belongs to
+        kernel.append(point_fn.__name__)
+        try:
+            return evaluate(point_fn, *args, **kwargs)
+        finally:
+            kernel.pop()
+    batching.dispatch_chunk, batching.evaluate = recording, named
     rng = np.random.default_rng(7)
     n = 3000
     p = dict(k=rng.uniform(1e6, 1e7, n), mu=rng.uniform(0.2, 0.8, n), N0=rng.uniform(1e3, 5e3, n))
@@ -43,7 +50,8 @@ SCRIPT = textwrap.dedent(
     lapack = sj.Options(chunk_size=512, method="eigenvalues").is_stable("vonwagner", Omega=50.0, **p)
     assert (lapack == opts.is_stable("vonwagner", Omega=50.0, **p)).all()
     np.savez(sys.argv[1], value=res.value, status=res.status, changes=res.changes, lam=lam, stable=stable,
-             devices=np.array(seen), count=jax.device_count())
+             devices=np.array(sorted((k, sorted(v)) for k, v in seen.items()), dtype=object),
+             count=jax.device_count())
     """
 )
 
@@ -51,25 +59,31 @@ SCRIPT = textwrap.dedent(
 def _run(env_value, tmp_path, name, extra=()):
     out = tmp_path / f"{name}.npz"
     env = {**os.environ, ENV: env_value}
+    # a timeout, so that a deadlock (see batching.evaluate's ``spread``) fails instead of hanging
     proc = subprocess.run([*extra, sys.executable, "-c", SCRIPT, str(out)], env=env, capture_output=True,
-                          text=True, check=False)
+                          text=True, check=False, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    return dict(np.load(out))
+    data = dict(np.load(out, allow_pickle=True))
+    data["devices"] = {k: set(v) for k, v in data["devices"]}
+    return data
 
 
 def test_results_are_identical_on_one_and_two_devices(tmp_path):
     one = _run("1", tmp_path, "one")
     two = _run("2", tmp_path, "two")
     assert int(one["count"]) == 1 and int(two["count"]) == 2
-    assert set(one["devices"].tolist()) == {0}
-    # chunks dealt out in turn: both devices ran some, of every kernel
-    assert set(two["devices"].tolist()) == {0, 1}
+    assert all(d == {0} for d in one["devices"].values())
+    # chunks of every LAPACK-free kernel dealt out to both devices in turn ...
+    for name in ("critical_point_hurwitz", "eigenvalues", "hurwitz_class"):
+        assert two["devices"][name] == {0, 1}, name
+    # ... and the LAPACK reference kernel kept on one
+    assert two["devices"]["eigenvalue_indicator"] == {0}
     for key in ("value", "status", "changes", "lam", "stable"):
         np.testing.assert_array_equal(one[key], two[key], err_msg=key)  # bit for bit: same code, same CPU
     assert np.isfinite(one["value"]).sum() > 100  # the comparison covers real crossings
 
 
-def test_single_chunk_stays_on_the_default_device(monkeypatch):
+def test_single_chunk_stays_on_the_first_device(monkeypatch):
     used = []
     from squealjax.kernels import batching
 
@@ -81,16 +95,18 @@ def test_single_chunk_stays_on_the_default_device(monkeypatch):
 
     monkeypatch.setattr(batching, "dispatch_chunk", recording)
     sj.is_stable("vonwagner", k=np.linspace(1e6, 1e7, 100))
-    assert used == [None]  # one chunk: no second device, so no second compilation
+    # one chunk: no second device, so no second compilation; committed to the
+    # first device, as the first of several chunks is (one compilation for both)
+    assert used == [jax.devices()[0]]
 
 
 def test_pinned_to_one_core_gives_one_device(tmp_path):
     if shutil.which("taskset") is None:
         pytest.skip("taskset (util-linux) not installed")
     code = "import json, jax, squealjax; print(json.dumps(jax.device_count()))"
-    env = {k: v for k, v in os.environ.items() if k != ENV}
+    env = {k: v for k, v in os.environ.items() if k not in (ENV, "JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
     proc = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], env=env, capture_output=True,
-                          text=True, check=False)
+                          text=True, check=False, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == 1
 
@@ -98,8 +114,9 @@ def test_pinned_to_one_core_gives_one_device(tmp_path):
 def test_callers_choice_is_kept():
     code = ("import jax; jax.config.update('jax_num_cpu_devices', 3); import squealjax; "
             "print(jax.device_count())")
-    env = {k: v for k, v in os.environ.items() if k != ENV}
-    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+    env = {k: v for k, v in os.environ.items() if k not in (ENV, "JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False,
+                          timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip().splitlines()[-1] == "3"
 
@@ -108,7 +125,7 @@ def test_callers_choice_is_kept():
 def test_bad_device_count_is_a_clear_error(bad):
     env = {**os.environ, ENV: bad}
     proc = subprocess.run([sys.executable, "-c", "import squealjax"], env=env, capture_output=True, text=True,
-                          check=False)
+                          check=False, timeout=300)
     assert proc.returncode != 0
     assert f"{ENV}={bad!r} is not a positive integer" in proc.stderr
     assert "unset it for one per core" in proc.stderr
@@ -141,8 +158,8 @@ def test_chunk_sizes_are_checked(name, bad):
 def test_dask_workers_get_one_device_each():
     from squealjax.sweep.distributed import worker_env
 
-    assert worker_env("off")[ENV] == "1"  # one worker per core, so one device per worker
-    assert ENV not in worker_env("off", single_thread=False)
+    assert worker_env("off")[ENV] == "1"  # the workers use the cores, each with one device
+    assert worker_env("off", single_thread=False)[ENV] == "1"
 
 
 # jaxlib primitives that run LAPACK (batched over XLA's intra-op thread pool)
@@ -211,3 +228,11 @@ def test_chunks_are_handed_to_jax_aligned():
     strided = batching._aligned(raw[::3])
     assert strided.flags.c_contiguous and strided.ctypes.data % batching.ALIGNMENT == 0
     np.testing.assert_array_equal(strided, raw[::3])
+
+
+def test_default_device_count_is_capped_by_cores_quota_and_maximum(monkeypatch):
+    monkeypatch.setattr(devices.os, "sched_getaffinity", lambda pid: set(range(64)), raising=False)
+    monkeypatch.setattr(devices, "_cgroup_cpus", lambda: None)
+    assert devices.usable_cores() == 64
+    monkeypatch.setattr(devices, "_cgroup_cpus", lambda: 3)  # e.g. docker --cpus 2.5
+    assert devices.usable_cores() == 3

@@ -3,7 +3,9 @@
 XLA's CPU backend runs the elementwise loops of one computation on about one
 core (measured on 2 cores: 1.1-1.35x a single pinned core), while two
 computations on two CPU devices run side by side. So importing squealjax
-asks JAX for one CPU device per usable core (``jax_num_cpu_devices``), and
+asks JAX for one CPU device per usable core (``jax_num_cpu_devices``; at
+most :data:`MAX_DEFAULT_DEVICES`, and no more than a cgroup CPU quota
+grants), and
 :func:`squealjax.kernels.batching.evaluate` deals its chunks out to the
 devices in turn, with a few in flight per device (critical speeds on 2
 cores: 1.5-1.9x one core, measured by ``squealjax bench``). Every device
@@ -20,6 +22,7 @@ then uses whatever devices exist.
 
 from __future__ import annotations
 
+import math
 import os
 
 import jax
@@ -32,15 +35,39 @@ ENV = "SQUEALJAX_CPU_DEVICES"
 #: dispatched (more measured no faster and holds more memory).
 IN_FLIGHT_PER_DEVICE = 2
 
-__all__ = ["ENV", "IN_FLIGHT_PER_DEVICE", "compute_devices", "configure", "usable_cores"]
+__all__ = ["ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "compute_devices", "configure", "usable_cores"]
+
+
+#: Default device count at most: each device compiles every kernel it runs
+#: once more (~1 s for the critical search), and on one device two chunks
+#: in flight already run side by side (1.75x of one core for the critical
+#: search on 2 cores), so more devices buy less than they cost to compile.
+MAX_DEFAULT_DEVICES = 4
+
+
+def _cgroup_cpus() -> int | None:
+    """CPUs a cgroup-v2 quota grants (``cpu.max``, e.g. a container's ``--cpus``), or None."""
+    try:
+        quota, period = open("/sys/fs/cgroup/cpu.max").read().split()[:2]
+    except (OSError, ValueError):
+        return None
+    if quota == "max":
+        return None
+    try:
+        return max(1, math.ceil(int(quota) / int(period)))
+    except (ValueError, ZeroDivisionError):
+        return None
 
 
 def usable_cores() -> int:
-    """Cores this process may run on (its CPU affinity, e.g. under ``taskset``)."""
+    """Cores this process may run on: its CPU affinity (e.g. under ``taskset``),
+    at most what a cgroup CPU quota grants."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):  # not Linux
-        return max(1, os.cpu_count() or 1)
+        cores = max(1, os.cpu_count() or 1)
+    quota = _cgroup_cpus()
+    return min(cores, quota) if quota else cores
 
 
 def requested_devices() -> int | None:
@@ -67,14 +94,16 @@ def configure() -> int | None:
     own setting, or JAX's backends already running)."""
     n = requested_devices()
     if n is None:
-        if jax.config.jax_num_cpu_devices != -1:
+        if getattr(jax.config, "jax_num_cpu_devices", -1) != -1:
             return None
         if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
             return None
-        n = usable_cores()
+        n = min(usable_cores(), MAX_DEFAULT_DEVICES)
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # backends already started: keep what exists
+        return None
+    except AttributeError:  # a JAX without the option: one device
         return None
     return n
 

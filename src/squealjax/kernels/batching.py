@@ -141,12 +141,16 @@ def evaluate(
     # Several chunks: dealt out to the CPU devices (one per core, see
     # squealjax.devices) in turn, a few in flight per device, so the cores
     # compute side by side while this thread pads and copies the next ones.
-    # One chunk stays on the default device (a second device would compile
-    # the kernel once more for nothing).
+    # A single chunk runs on the first device only (another device would
+    # compile the kernel once more for nothing), committed to it like the
+    # first of several, so one- and many-chunk calls share a compilation.
     # Kernels that are not spread keep one chunk in flight: independent
     # computations may run at once even on one device, which is what
     # jaxlib's LAPACK kernels must not do (see ``spread``).
-    devices = compute_devices() if spread and len(starts) > 1 else [None]
+    if spread:
+        devices = compute_devices()[: max(1, len(starts))]
+    else:
+        devices = [None]
     window = IN_FLIGHT_PER_DEVICE * len(devices) if spread else 1
     if devices[0] is not None:  # the scalars, placed once per device (not once per chunk: 30 us each)
         with float64():

@@ -28,7 +28,8 @@ boundary), is checked once at the end: up to ``1 + KAPPA_SLACK`` the answer
 is within 1e-9 of the reference's. The root is found by ITP (Oliveira &
 Takahashi 2021, ACM TOMS 47(1) 5: bisection's worst case plus one step,
 superlinear on smooth functions) in ``over`` (final bracket ratio
-``1 + rtol`` for log scans, width ``rtol * |x|`` for linear ones): von
+``1 + rtol`` for log scans, width ``rtol`` times the scan bracket's upper
+end for linear ones): von
 Wagner's crossings take at most 8 steps (65536 random points; most end at
 the noise stop below) instead of bisection's ~38; :data:`ITP_STEPS` run for
 every point, and the slower ones get a second pass with more.
@@ -151,7 +152,8 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         scan: the scan values (a tuple or array of float64, increasing), as
             :meth:`squealjax.Search.scan` makes them.
         log_spacing: final bracket ``b / a <= 1 + rtol`` (True) or
-            ``b - a <= rtol * |b|`` (False).
+            ``b - a <= rtol * |x_j|`` (False), ``x_j`` the scan value
+            that ends the first unstable scan bracket.
         rtol: relative width of the final bracket.
         params: the point's other parameters, scalars.
         steps: ITP steps (None: :data:`ITP_STEPS`); a point not converged

@@ -89,22 +89,23 @@ def compilation_cache_dir() -> str | None:
 def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> dict[str, str]:
     """Environment for squealjax worker processes (``LocalCluster(env=...)``).
 
-    ``XLA_FLAGS`` limits XLA's CPU kernels to one intra-op thread and
-    ``SQUEALJAX_CPU_DEVICES`` to one CPU device (one worker = one core; see
-    :mod:`squealjax.devices`) unless ``single_thread`` is False, and
+    ``XLA_FLAGS`` limits XLA's CPU kernels to one intra-op thread (one
+    worker = one core) unless ``single_thread`` is False;
+    ``SQUEALJAX_CPU_DEVICES=1`` gives each worker one CPU device (Dask's
+    workers and threads already use the cores; see :mod:`squealjax.devices`);
     ``SQUEALJAX_COMPILATION_CACHE`` points every worker at the same
     persistent compilation cache.
     """
     env: dict[str, str] = {}
     cache = cache_dir if cache_dir is not None else compilation_cache_dir()
     env[CACHE_ENV] = cache if cache is not None else "off"
+    env[devices.ENV] = "1"
     if single_thread:
         flags = os.environ.get("XLA_FLAGS", "").split()
         for flag in SINGLE_THREAD_XLA_FLAGS:
             if not any(f.split("=")[0] == flag.split("=")[0] for f in flags):
                 flags.append(flag)
         env["XLA_FLAGS"] = " ".join(flags)
-        env[devices.ENV] = "1"
         for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[name] = "1"
     return env

@@ -413,7 +413,7 @@ def plan(spec: SweepSpec, *, calibrate: bool = True) -> Plan:
         t1 = time.perf_counter()
         compute_chunk(spec, opts, values, first.shape)
         t2 = time.perf_counter()
-        per_point_s = (t2 - t1) / opts.chunk_size  # a padded chunk costs a full chunk
+        per_point_s = (t2 - t1) / padded_size(spec)  # a padded chunk costs a full chunk
         compile_s = max(0.0, (t1 - t0) - (t2 - t1))
     return Plan(spec.size, n_chunks, spec.chunk_size, per_point * spec.size, compile_s, per_point_s)
 
