@@ -13,6 +13,7 @@ import pytest
 
 import references as R
 import squealjax as sj
+from squealjax import compilation_cache
 from squealjax.errors import ParameterError
 from squealjax.kernels import quartic as Q
 from squealjax.kernels import state
@@ -351,7 +352,7 @@ def test_onset_frequency_at_the_boundary():
 def test_compilation_cache_helper(tmp_path):
     old = jax.config.jax_compilation_cache_dir
     try:
-        path = Q.enable_compilation_cache(str(tmp_path / "cache"))
+        path = compilation_cache.enable(str(tmp_path / "cache"))
         assert jax.config.jax_compilation_cache_dir == path
     finally:
         jax.config.update("jax_compilation_cache_dir", old)

@@ -178,23 +178,38 @@ class Options:
         with float64():
             if indicator is not quartic.hurwitz_indicator:
                 return batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size) <= 0
-            # Stages: tier 1 alone everywhere (one fused loop); tier 1b (with
-            # an estimated condition number) where tier 1 left the point open
-            # (~3% of random von Wagner points: growth rates between the
-            # rounding tolerance and its kappa cap); the tiered indicator on
-            # what is still open (~0 of von Wagner's points).
-            code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape,
-                                              self.stability_chunk_size, spread=True))
-            code = code.reshape(-1)
+        code, _ = self.stability_codes(mdl, values, shape)
+        return (code != quartic.CLASS_UNSTABLE).reshape(shape)
+
+    def stability_codes(self, model: Model, values: dict[str, np.ndarray], shape: tuple[int, ...]):
+        """:meth:`is_stable`'s two-DOF stages on resolved ``values``.
+
+        Stages: tier 1 alone everywhere (one fused loop); tier 1b (with an
+        estimated condition number) where tier 1 left the point open (~3% of
+        random von Wagner points: growth rates between the rounding tolerance
+        and its kappa cap); the tiered indicator on what is still open (~0 of
+        von Wagner's points).
+
+        Returns:
+            ``(code, open_counts)``: flat int8 :data:`quartic.CLASS_STABLE` /
+            :data:`quartic.CLASS_UNSTABLE` per point, and the points left open
+            after tier 1 and after tier 1b.
+        """
+        with float64():
+            code = np.array(batching.evaluate(quartic.hurwitz_class, (model,), values, shape,
+                                              self.stability_chunk_size, spread=True)).reshape(-1)
+            counts = []
             open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+            counts.append(int(open_.size))
             if open_.size:
-                code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape,
+                code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (model,), values, shape,
                                                 self.stability_chunk_size, at=open_, spread=True)
                 open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+            counts.append(int(open_.size))
             if open_.size:
-                margin = batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size, at=open_)
+                margin = batching.evaluate(self.indicator(model), (model,), values, shape, self.chunk_size, at=open_)
                 code[open_] = np.where(margin > 0, quartic.CLASS_UNSTABLE, quartic.CLASS_STABLE)
-        return (code != quartic.CLASS_UNSTABLE).reshape(shape)
+        return code, tuple(counts)
 
     # -- critical parameter -----------------------------------------------
     def critical_result(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> CriticalResult:

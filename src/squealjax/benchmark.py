@@ -235,13 +235,8 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     disagree = int(np.sum(stable != ref_stable))
     # which stage of is_stable decides: tier 1, tier 1b on its open points, the tiered indicator on the rest
     mdl_s = sj.model("vonwagner")
-    svalues, sshape = mdl_s.resolve(points)
-    with jax.enable_x64(True):
-        code = np.array(batching.evaluate(quartic.hurwitz_class, (mdl_s,), svalues, sshape))
-        open1 = np.flatnonzero(code == quartic.CLASS_OPEN)
-        if open1.size:
-            code[open1] = batching.evaluate(quartic.hurwitz_class_1b, (mdl_s,), svalues, sshape, at=open1)
-    tier_share = {"open_after_tier1": open1.size / n, "open_after_tier1b": float(np.mean(code == quartic.CLASS_OPEN))}
+    _, (open1, open1b) = sj.Options().stability_codes(mdl_s, *mdl_s.resolve(points))
+    tier_share = {"open_after_tier1": open1 / n, "open_after_tier1b": open1b / n}
     row("squealjax is_stable (auto: tier 1, 1b, tiered)", "stability", n, first, best,
         accuracy={"disagreements": disagree, **tier_share},
         note="public API (checks, chunking, padding): tier-1 class everywhere, tiered indicator on its open points")

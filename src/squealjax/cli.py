@@ -594,7 +594,7 @@ def bench_command(
     a numpy bisection baseline, and a critical-speed sweep to HDF5 end to end.
     Prints points/s, ratios to the baselines, compile time, peak RSS and accuracy
     against LAPACK, and writes the same with the machine's CPU and core count as
-    JSON. A full run takes ~5 minutes on 2 cores; the defaults are the issue's
+    JSON. A full run takes 1-2 minutes on 2 cores; the defaults are the issue's
     sizes. benchmarks/bench.py in a checkout runs the same into
     benchmarks/results/latest.json.
     """

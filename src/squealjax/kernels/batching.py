@@ -66,11 +66,10 @@ def _aligned(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def dispatch_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mapping[str, np.ndarray], size: int,
-                   device=None):
+def dispatch_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: dict, size: int, device=None):
     """Start compiled ``fn`` on 1-D ``varying`` arrays (at least one, all of
     length n <= ``size``), padded to ``size``, on ``device`` (None: the
-    default one). Returns ``(n, outputs)`` with the outputs still computing
+    default one); ``fixed``: the scalar parameters (a dict, on ``device``). Returns ``(n, outputs)`` with the outputs still computing
     (JAX dispatches asynchronously): :func:`collect` waits for them."""
     n = len(next(iter(varying.values())))
     pad = size - n
@@ -78,18 +77,13 @@ def dispatch_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mappi
     with float64():
         if device is not None:
             batch = jax.device_put(batch, device)
-        return n, fn(batch, fixed if device is not None else dict(fixed))
+        return n, fn(batch, fixed)
 
 
 def collect(pending) -> object:
     """Numpy outputs of a :func:`dispatch_chunk`, padding dropped."""
     n, out = pending
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
-
-
-def run_chunk(fn: Callable, varying: Mapping[str, np.ndarray], fixed: Mapping[str, np.ndarray], size: int):
-    """:func:`dispatch_chunk` and :func:`collect` in one (default device)."""
-    return collect(dispatch_chunk(fn, varying, fixed, size))
 
 
 def evaluate(
@@ -152,11 +146,8 @@ def evaluate(
     else:
         devices = [None]
     window = IN_FLIGHT_PER_DEVICE * len(devices) if spread else 1
-    if devices[0] is not None:  # the scalars, placed once per device (not once per chunk: 30 us each)
-        with float64():
-            fixed_on = {d: jax.device_put(dict(fixed), d) for d in devices}
-    else:
-        fixed_on = {None: fixed}
+    with float64():  # the scalars, placed once per device (not once per chunk: 30 us each)
+        fixed_on = {d: jax.device_put(fixed, d) if d is not None else fixed for d in devices}
     pieces, in_flight = [], collections.deque()
     for i, start in enumerate(starts):
         chunk = {k: v[start : start + size] for k, v in varying_full.items()}

@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 
 from squealjax.kernels import quartic
-from squealjax.kernels.critical import Status
+from squealjax.kernels.critical import MAX_SCAN_POINTS, Status
 
 #: The search solves ``max Re(lambda) = base``; the reference's boundary is at
 #: ``base * kappa``. The difference moves a crossing by ``(kappa - 1)`` times
@@ -175,7 +175,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     # index + 1, stability changes, previous flag, band flag): with several
     # carries XLA fuses the whole test into each carry's update and computes
     # it once per carry (4x the work, measured); one carry, one evaluation.
-    bits = 21  # scan_points < 2**21
+    bits = MAX_SCAN_POINTS.bit_length()  # scan index + 1 and change count fit
 
     def scan_step(i, state):
         stable, unstable = _classify(model, over, params, scan[i])

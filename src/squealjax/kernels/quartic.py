@@ -175,7 +175,6 @@ __all__ = [
     "RELIABLE_FRACTION",
     "RESIDUAL_LIMIT",
     "eigenvalues",
-    "enable_compilation_cache",
     "hurwitz_class",
     "hurwitz_class_1b",
     "hurwitz_indicator",
@@ -1118,14 +1117,3 @@ def eigenvalues(model, params):
 def least_stable(model, params):
     """Per-point kernel: ``(growth_rate, frequency, damping_ratio)`` from :func:`eigenvalues`."""
     return state.least_stable(eigenvalues(model, params))
-
-
-# ---------------------------------------------------------------------------
-# global setup
-# ---------------------------------------------------------------------------
-def enable_compilation_cache(path: str | None = None) -> str | None:
-    """Switch on JAX's persistent compilation cache; see
-    :func:`squealjax.compilation_cache.enable` (kept here for older callers)."""
-    from squealjax import compilation_cache
-
-    return compilation_cache.enable(path)

@@ -81,11 +81,6 @@ def _import_distributed():
 # worker side: plain data in, plain numpy arrays out
 
 
-def compilation_cache_dir() -> str | None:
-    """The persistent compilation cache workers use (see :mod:`squealjax.compilation_cache`)."""
-    return compilation_cache.cache_dir()
-
-
 def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> dict[str, str]:
     """Environment for squealjax worker processes (``LocalCluster(env=...)``).
 
@@ -97,7 +92,7 @@ def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> d
     persistent compilation cache.
     """
     env: dict[str, str] = {}
-    cache = cache_dir if cache_dir is not None else compilation_cache_dir()
+    cache = cache_dir if cache_dir is not None else compilation_cache.cache_dir()
     env[CACHE_ENV] = cache if cache is not None else "off"
     env[devices.ENV] = "1"
     if single_thread:
@@ -517,7 +512,6 @@ __all__ = [
     "DEFAULT_CONNECT_TIMEOUT",
     "calibrate_task",
     "cluster_client",
-    "compilation_cache_dir",
     "compute_task",
     "describe_tasks",
     "plan_distributed",
