@@ -173,6 +173,10 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
     np.testing.assert_array_equal(two_pass.status, normal.status)
     np.testing.assert_array_equal(two_pass.changes, normal.changes)
     np.testing.assert_allclose(two_pass.value, normal.value, rtol=1e-10)
+    # and both against the independent LAPACK search (same bound as the one-pass tests)
+    ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    np.testing.assert_array_equal(two_pass.status, ref.status)
+    np.testing.assert_allclose(two_pass.value, ref.value, rtol=1e-9)
 
 
 def test_undamped_coalescence_goes_to_the_reference_search():
