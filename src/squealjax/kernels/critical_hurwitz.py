@@ -13,9 +13,20 @@ test's rounding bound). The reference rule's tolerance is ``base * kappa``
 model), so the two classifications differ only where a scan value's growth
 rate lies in ``(base, base * kappa]``: for ``kappa = 1.0024`` (the largest
 measured on random von Wagner points) an interval ~1e-11 1/s wide. The scan is
-a ``fori_loop`` over its values, each pass one fused elementwise loop over the
-chunk's points (vmapping over the scan instead materialises a dozen
-``(points, scan)`` intermediates: 3x slower, measured).
+a ``fori_loop`` over its values, :data:`SCAN_UNROLL` values a pass, each pass
+one fused elementwise loop over the chunk's points (vmapping over the scan
+instead materialises a dozen ``(points, scan)`` intermediates: 3x slower,
+measured).
+
+Laurent scan. Where the model's matrices are Laurent polynomials in
+``over`` (:meth:`squealjax.models.Model.laurent_entries`: von Wagner's model
+in ``Omega`` and most of its other parameters), the quartic shifted by one
+constant ``s`` per point has Laurent coefficients, computed once per point
+(:mod:`squealjax.kernels.quartic_laurent`), and a scan value costs a dot
+product with its powers per coefficient instead of rebuilding the model
+(~75 operations instead of ~260; 2.6x faster scan, measured). The
+refinement below always evaluates the model itself. See
+:func:`_laurent_classifier` for what the constant shift changes.
 
 Refinement. In the first unstable bracket the crossing is the root of the
 continuous value of the same test (``-min(c0/S0, c1/S1, c3/S3, H3/T)``,
@@ -64,8 +75,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from squealjax.kernels import quartic
+from squealjax.kernels import quartic, quartic_laurent
 from squealjax.kernels.critical import MAX_SCAN_POINTS, Status
 
 #: The search solves ``max Re(lambda) = base``; the reference's boundary is at
@@ -101,6 +113,14 @@ ITP_STEPS = 10
 #: one flags: more than bisection needs for a 128-point scan bracket to
 #: 1e-12 (~37), so only the flags with other reasons remain.
 LONG_ITP_STEPS = 48
+
+#: Scan values per pass of the scan's loop. One value per pass streams every
+#: point's loop-invariant inputs (~20-30 arrays) from memory for ~75-260
+#: operations: memory-bound. Sixteen per pass read them once for all
+#: sixteen (von Wagner, 65536 points, one core: 975 -> 372 ns a point for
+#: the Laurent scan, 980 -> 569 for the general one; 32 was no faster, and
+#: the general scan 4x slower).
+SCAN_UNROLL = 16
 
 __all__ = [
     "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
@@ -143,6 +163,56 @@ def _kappa_hat(model, over, params, x):
     return jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
 
 
+def _laurent_classifier(model, over, params, scan):
+    """``classify(i) -> (stable, unstable)`` at scan value ``i``, from the
+    quartic's Laurent coefficients in ``over``
+    (:mod:`squealjax.kernels.quartic_laurent`), or None where the model is
+    not Laurent in ``over``, the scan is not concrete, or a negative power
+    meets a scan value ``<= 0``.
+
+    The shift is one constant per point, ``s = max(base(lo), base(hi))``,
+    not each scan value's own ``base`` (which would need the state matrix's
+    norm at every value): the scan then classifies as the per-value test
+    except where a scan value's ``max Re(lambda)`` lies between ``base(x)``
+    and ``s`` (a window of a few 1e-9 1/s). The bracket's ends are
+    re-evaluated with ``base(x)`` by the refinement, which flags a bracket
+    whose ends disagree, so such a window can only go unseen where it is
+    the point's only unstable (or only stable) stretch of the scan.
+    """
+    if isinstance(scan, jax.core.Tracer):
+        return None
+    values = np.asarray(scan, dtype=np.float64)
+    lq = quartic_laurent.laurent_quartic(model, over, params)
+    if lq is None or (min(lq.powers) < 0 and values.min() <= 0):
+        return None
+    lo, hi = float(values[0]), float(values[-1])
+
+    def base_at(x):
+        M, D, K = lq.entries_at(x)
+        return quartic._tolerances(M, D, K, lq.at(x)[0][0])[0]
+
+    s = jnp.maximum(base_at(lo), base_at(hi))
+    shifted = lq.shifted(s)
+    rounding = lq.rounding()
+    table = {k: jnp.asarray(v) for k, v in quartic_laurent.powers_table(lq.powers, values).items()}
+    abs_table = {k: jnp.abs(v) for k, v in table.items()}
+
+    def classify(i):
+        xs = {k: v[i] for k, v in table.items()}
+        ax = {k: v[i] for k, v in abs_table.items()}
+
+        def at(c, which, powers):
+            terms = [t[which] * powers[k] for k, t in c.items()]
+            return sum(terms[1:], terms[0]) if terms else jnp.float64(0.0)
+
+        c = tuple(at(ci, 0, xs) for ci in shifted)
+        sums = tuple(at(ci, 1, ax) for ci in shifted)
+        _, stable, unstable = quartic._hurwitz_of_shifted(c, sums, rounding=rounding)
+        return stable, unstable
+
+    return classify
+
+
 def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None):
     """Critical value of ``over`` at one point of a two-DOF model.
 
@@ -167,6 +237,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         module docstring) or :data:`FALLBACK_STEPS` (ITP did not converge in
         ``steps``: rerun with more).
     """
+    scan_values = scan
     scan = jnp.asarray(scan, dtype=jnp.float64)
     size = scan.shape[0]
     x0 = scan[0]
@@ -177,8 +248,16 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     # it once per carry (4x the work, measured); one carry, one evaluation.
     bits = MAX_SCAN_POINTS.bit_length()  # scan index + 1 and change count fit
 
+    classify = _laurent_classifier(model, over, params, scan_values)
+    if classify is None:
+        def classify(i):
+            return _classify(model, over, params, scan[i])
+
+    def value_at(x):
+        return _value(model, over, params, x)
+
     def scan_step(i, state):
-        stable, unstable = _classify(model, over, params, scan[i])
+        stable, unstable = classify(i)
         first1 = state & ((1 << bits) - 1)
         changes = (state >> bits) & ((1 << bits) - 1)
         previous = (state >> (2 * bits)) & 1
@@ -189,7 +268,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         band = band | (~(stable | unstable)).astype(jnp.int64)
         return first1 | (changes << bits) | (u << (2 * bits)) | (band << (2 * bits + 1))
 
-    state = jax.lax.fori_loop(0, size, scan_step, jnp.int64(0))
+    state = jax.lax.fori_loop(0, size, scan_step, jnp.int64(0), unroll=SCAN_UNROLL)
     first = (state & ((1 << bits) - 1)).astype(jnp.int32) - 1
     changes = ((state >> bits) & ((1 << bits) - 1)).astype(jnp.int32)
     band = ((state >> (2 * bits + 1)) & 1) == 1
@@ -207,8 +286,8 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     j = jnp.clip(first, 1, size - 1)
     a, b = scan[j - 1], scan[j]
     half_width = 0.5 * rtol * (a if log_spacing else jnp.abs(b))
-    fa, _ = _value(model, over, params, (a))
-    fb, _ = _value(model, over, params, (b))
+    fa, _ = value_at(a)
+    fb, _ = value_at(b)
     ordered = (fa <= 0) & (fb > 0)
     steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
     kappa1 = 0.2 / (b - a)
@@ -228,7 +307,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
         x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
         x = jnp.clip(x, a, b)
-        fx, noise = _value(model, over, params, (x))
+        fx, noise = value_at(x)
         # within rounding noise of the root (~1e-11 relative for von Wagner's
         # model): no sign below this is meaningful, so the search ends at x
         up = (fx > 0) | noise

@@ -392,10 +392,16 @@ def _shifted_hurwitz(a, sums, s, one_division=False):
     cross-multiplication and only the smallest is divided (the same value up
     to rounding): each division is a fusion root that XLA's CPU fusion
     feeds with its own copy of the whole computation before it."""
-    c4, c3, c2, c1, c0 = _taylor_shift(a, s)
     # bounds of the shifted coefficients' abs-sums: the same shift of the S_i (s > 0)
-    shifted_sums = _taylor_shift(sums, s)
-    e4, e3, e2, e1, e0 = (COEFFICIENT_ROUNDING * _EPS * x for x in shifted_sums)
+    return _hurwitz_of_shifted(_taylor_shift(a, s), _taylor_shift(sums, s), one_division=one_division)
+
+
+def _hurwitz_of_shifted(c, shifted_sums, rounding=COEFFICIENT_ROUNDING, one_division=False):
+    """:func:`_shifted_hurwitz` from the shifted coefficients ``c = (c4, ..., c0)``
+    and bounds of their abs-sums, each ``c_i`` computed with absolute error at
+    most ``rounding * eps`` times its abs-sum."""
+    c4, c3, c2, c1, c0 = c
+    e4, e3, e2, e1, e0 = (rounding * _EPS * x for x in shifted_sums)
     sg = jnp.where(c4 < 0, -1.0, 1.0)
     c4, c3, c2, c1, c0 = (sg * x for x in (c4, c3, c2, c1, c0))
     t1 = c3 * c2 * c1
@@ -419,9 +425,7 @@ def _shifted_hurwitz(a, sums, s, one_division=False):
     unstable = neg | (pos & (h3 < -bh))
 
     def rel(x, bound):  # c_i / S_i from c_i / e_i
-        return jnp.where(bound > 0, x / jnp.where(bound > 0, bound, 1.0), jnp.sign(x)) * (
-            COEFFICIENT_ROUNDING * _EPS
-        )
+        return jnp.where(bound > 0, x / jnp.where(bound > 0, bound, 1.0), jnp.sign(x)) * (rounding * _EPS)
 
     if one_division:
         _, s3, _, s1, s0 = shifted_sums

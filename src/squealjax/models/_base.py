@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from squealjax.errors import ParameterError, UnknownModelError
+from squealjax.models.laurent import Laurent
 
 Matrices = tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]
 
@@ -242,6 +243,31 @@ class Model:
             for X in built
         )
 
+    def laurent_entries(self, params: Mapping[str, jnp.ndarray], over: str) -> tuple[tuple[Laurent, ...], ...] | None:
+        """``(M, D, K)``'s entries as Laurent polynomials in parameter ``over``, or None.
+
+        The builder is called with ``over`` replaced by the variable of
+        :class:`squealjax.models.laurent.Laurent` and the other parameters as
+        given (pure, traceable): where it only adds, multiplies, divides by
+        monomials and takes integer powers of ``over``, each entry comes back
+        as ``{power: coefficient}``, coefficients computed by the builder's
+        own arithmetic. Anything else (a function of ``over``, a branch on it,
+        a builder that stacks its matrices itself) gives None: the model is
+        then not Laurent in ``over`` as far as kernels can tell.
+        """
+        self.parameter(over)
+        full = self.complete({**params, over: Laurent.variable()})
+        token = _UNSTACKED.set(_LAURENT)
+        try:
+            built = self.matrices(full)
+        except Exception:  # noqa: BLE001 - anything beyond Laurent arithmetic: not Laurent
+            return None
+        finally:
+            _UNSTACKED.reset(token)
+        if len(built) != 3 or not all(isinstance(X, Unstacked) for X in built):
+            return None
+        return tuple(X.flat for X in built)
+
     def __repr__(self) -> str:
         return f"Model({self.name!r}, ndof={self.ndof}, parameters={list(self.parameter_names)})"
 
@@ -249,6 +275,9 @@ class Model:
 #: Set while :meth:`Model.entries` calls a builder: :func:`matrix` then returns
 #: :class:`Unstacked` entries instead of a stacked array.
 _UNSTACKED = contextvars.ContextVar("squealjax_unstacked_matrices", default=False)
+#: The value of ``_UNSTACKED`` inside :meth:`Model.laurent_entries`: entries
+#: stay Laurent polynomials (constants lifted, no broadcasting).
+_LAURENT = "laurent"
 
 
 class Unstacked:
@@ -275,7 +304,10 @@ def matrix(rows: list[list[object]]) -> jnp.ndarray:
     Entries may be Python numbers (e.g. ``0``) or arrays; all are broadcast
     together, so a model written with scalars works on arrays too.
     """
-    if _UNSTACKED.get():
+    mode = _UNSTACKED.get()
+    if mode == _LAURENT:
+        return Unstacked(tuple(Laurent.lift(e) for row in rows for e in row), len(rows[0]))
+    if mode:
         flat = jnp.broadcast_arrays(*(jnp.asarray(e, dtype=jnp.float64) for row in rows for e in row))
         return Unstacked(tuple(flat), len(rows[0]))
     flat = [jnp.asarray(e, dtype=jnp.float64) for row in rows for e in row]

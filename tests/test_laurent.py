@@ -1,0 +1,224 @@
+"""Laurent structure of the models and the critical kernel's Laurent scan.
+
+* :class:`squealjax.models.laurent.Laurent` arithmetic against numbers, and
+  the operations that leave Laurent polynomials raise;
+* ``Model.laurent_entries`` rebuilt at random values equals ``Model.entries``
+  to a few ulps for every model and parameter it accepts, and is None where a
+  builder goes beyond Laurent arithmetic;
+* the scan's Laurent classifier never contradicts the general one (the
+  model rebuilt at every scan value), on random and near-boundary points;
+* the critical kernel gives the same answers through the general scan (a
+  copy of von Wagner's model that hides its structure) as through the
+  Laurent scan, and both match the LAPACK search.
+
+Tolerances: rebuilt entries are the builder's arithmetic in another order,
+so they differ by a few roundings of the entry's terms: 1e-14 of the sum of
+the absolute values of the terms. The two scans are both rigorous up to
+their rounding bands, so any contradiction is a bug (tolerance zero).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import references as R
+import squealjax as sj
+from squealjax.kernels import batching, critical_hurwitz, quartic_laurent
+from squealjax.models import model, unregister
+from squealjax.models.laurent import Laurent, NotLaurent
+
+MODELS = ["vonwagner", "shin", "hoffmann", "popp", "popp-preload"]
+
+
+def _value(p: Laurent, x: float) -> float:
+    return sum(c * x**k for k, c in p.terms.items())
+
+
+def test_laurent_arithmetic_matches_numbers():
+    x = Laurent.variable()
+    p = (3.0 * x + 2.0) * (x - 1.0 / x) / 4.0 - x**2 + 5.0 / (2.0 * x) ** 2 - (-x) + (+x)
+    assert p.powers == (-2, -1, 0, 1, 2)
+    for v in (0.3, 1.7, 25.0):
+        expect = (3 * v + 2) * (v - 1 / v) / 4 - v**2 + 5 / (2 * v) ** 2 + 2 * v
+        assert _value(p, v) == pytest.approx(expect, rel=1e-14)
+    assert (x * 0).terms == {} and (x - x).terms == {}  # exact Python zeros are dropped
+    assert (x**-2).terms == {-2: 1.0} and (x**2.0).terms == {2: 1.0}
+    # arrays (numpy and JAX) as coefficients, on either side
+    q = np.array([1.0, 2.0]) * x + jnp.array([3.0, 4.0])
+    np.testing.assert_array_equal(q.terms[1], [1.0, 2.0])
+    np.testing.assert_array_equal(q.terms[0], [3.0, 4.0])
+
+
+@pytest.mark.parametrize("bad", [
+    lambda x: 1.0 / (1.0 + x),
+    lambda x: x ** 0.5,
+    lambda x: (1.0 + x) ** -1,
+    lambda x: float(x),
+    lambda x: bool(x),
+])
+def test_what_leaves_laurent_polynomials_raises(bad):
+    with pytest.raises(TypeError):
+        bad(Laurent.variable())
+    assert issubclass(NotLaurent, TypeError)
+
+
+def test_jax_functions_of_the_variable_raise():
+    with pytest.raises(TypeError):
+        jnp.sqrt(Laurent.variable())
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_laurent_entries_rebuild_the_model(name):
+    mdl = model(name)
+    rng = np.random.default_rng(11)
+    p = R.random_params(name, rng, 32)
+    accepted = 0
+    for over in mdl.parameter_names:
+        if over in mdl.dependent_defaults and over not in p:
+            continue
+        values, _ = mdl.resolve({k: v for k, v in p.items() if k != over}, exclude=(over,))
+        full = {k: jnp.asarray(v) for k, v in values.items()}
+        laurent = mdl.laurent_entries(full, over)
+        if laurent is None:
+            continue
+        accepted += 1
+        x = jnp.asarray(p[over]) if over in p else jnp.full(32, mdl.parameter(over).default)
+        direct = mdl.entries({**full, over: x})
+        lq = quartic_laurent.LaurentQuartic(laurent)
+        rebuilt = lq.entries_at(x)
+        for E, F, L in zip(direct, rebuilt, laurent):
+            for e, f, poly in zip(E, F, L):
+                scale = sum(np.abs(np.asarray(c)) * np.abs(np.asarray(x)) ** k for k, c in poly.terms.items())
+                np.testing.assert_array_less(np.abs(np.asarray(e) - np.asarray(f)), 1e-14 * scale + 1e-300)
+    if name == "hoffmann":  # its builder calls jnp.zeros_like(M): only stacked matrices do
+        assert accepted == 0
+    else:
+        assert accepted >= 3  # the other seed models are Laurent in most of their parameters
+
+
+def test_vonwagner_is_laurent_in_omega_and_structural_zeros_are_dropped():
+    mdl = model("vonwagner")
+    values, _ = mdl.resolve({}, exclude=("Omega",))
+    (M, D, K) = mdl.laurent_entries(values, "Omega")
+    assert [e.powers for e in M] == [(0,), (), (), (0,)]
+    assert [e.powers for e in D] == [(-1, 0), (1,), (0, 1), (0,)]
+    assert all(e.powers == (0,) for e in K)
+    lq = quartic_laurent.LaurentQuartic((M, D, K))
+    assert lq.powers == (-1, 0, 1, 2)
+    # the abs-sums are sums of |products|: the Omega^2 term of a2 is Phi^2
+    assert float(lq.coefficients[2][2][0]) == pytest.approx(0.32**2, rel=1e-15)
+
+
+def _vonwagner_hidden(name):
+    """von Wagner's model with Omega passed through exp(log(.)): the same
+    matrices to rounding, but not Laurent as far as the kernel can tell."""
+    base = model("vonwagner")
+
+    def build(p):
+        return base.matrices({**p, "Omega": jnp.exp(jnp.log(p["Omega"]))})
+
+    return sj.Model(name=name, title="von Wagner, structure hidden", reference="test", ndof=2,
+                    parameters=base.parameters, matrices=build, dependent_defaults=base.dependent_defaults)
+
+
+def test_builders_beyond_laurent_arithmetic_give_none():
+    hidden = _vonwagner_hidden("laurent-hidden-1")
+    values, _ = hidden.resolve({}, exclude=("Omega",))
+    assert hidden.laurent_entries(values, "Omega") is None
+    assert model("vonwagner").laurent_entries(values, "Omega") is not None
+
+    def stacked(p):  # builds its matrices without matrix(): not read as Laurent
+        M = jnp.eye(2) * p["m"]
+        return M, 0.1 * M, M * p["k"]
+
+    own = sj.Model(name="laurent-stacked", title="t", reference="test", ndof=2,
+                   parameters=(sj.Parameter("m", "kg", 1.0, "mass", 0.0, lower_open=True),
+                               sj.Parameter("k", "N/m", 100.0, "stiffness", 0.0)),
+                   matrices=stacked)
+    assert own.laurent_entries({"m": 1.0}, "k") is None
+
+
+def _both_scans(mdl, over, scan, p):
+    def per(q):
+        q = {**q}
+        cl = critical_hurwitz._laurent_classifier(mdl, over, q, scan)
+        assert cl is not None
+        out = []
+        for i in range(len(scan)):
+            out += list(critical_hurwitz._classify(mdl, over, q, jnp.float64(scan[i])))
+            out += list(cl(i))
+        return jnp.stack(out).reshape(len(scan), 4)
+
+    values, _ = mdl.resolve(p, exclude=(over,))
+    batched = {k: jnp.asarray(np.broadcast_to(v, np.broadcast_shapes(*(u.shape for u in values.values()))))
+               for k, v in values.items()}
+    return np.asarray(jax.jit(jax.vmap(per))(batched))
+
+
+@pytest.mark.parametrize("name, over, lo, hi", [
+    ("vonwagner", "Omega", 1e-2, 1e4), ("vonwagner", "k", 1e5, 1e8), ("vonwagner", "r", 0.05, 0.3),
+    ("shin", "N", 0.0, 5000.0), ("popp-preload", "mu", 0.0, 2.0), ("popp", "mu", 0.0, 2.0),
+])
+def test_laurent_scan_never_contradicts_the_general_scan(name, over, lo, hi):
+    mdl = model(name)
+    rng = np.random.default_rng(12)
+    p = R.random_params(name, rng, 512, exclude=(over,))
+    scan = tuple(float(x) for x in sj.Search(scan_points=24).scan(lo, hi))
+    flags = _both_scans(mdl, over, scan, p)
+    s0, u0, s1, u1 = (flags[..., i] for i in range(4))
+    assert not ((s0 & u1) | (u0 & s1)).any()
+    decided = s1 | u1
+    assert decided.mean() > 0.99
+    assert u1.any() and s1.any()
+
+
+def test_laurent_scan_next_to_the_vonwagner_boundary():
+    # scan values within 1e-4 .. 1e-8 relative of each point's crossing: no
+    # contradiction anywhere; 1e-4 away always decided, 1e-6 mostly (measured
+    # 87%: the Laurent scan's band is ~4x the general one's, as it allows for
+    # more roundings, see quartic_laurent.LaurentQuartic.rounding; a random
+    # scan value lands this close to a crossing about once in 10^6)
+    rng = np.random.default_rng(13)
+    p = R.random_params("vonwagner", rng, 256, exclude=("Omega",))
+    res = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    mdl = model("vonwagner")
+    factors = [1 - 1e-4, 1 - 1e-6, 1 - 1e-8, 1 + 1e-8, 1 + 1e-6, 1 + 1e-4]
+    decided_at_1e6 = []
+    for i in np.flatnonzero(res.status == sj.Status.CROSSING)[:24]:
+        scan = tuple(float(res.value[i] * f) for f in factors)
+        flags = _both_scans(mdl, "Omega", scan, {k: v[i : i + 1] for k, v in p.items()})[0]
+        s0, u0, s1, u1 = (flags[:, j] for j in range(4))
+        assert not ((s0 & u1) | (u0 & s1)).any()
+        assert s1[0] and u1[-1]
+        decided_at_1e6 += [s1[1], u1[4]]
+    assert len(decided_at_1e6) == 48 and np.mean(decided_at_1e6) > 0.75
+
+
+def test_general_scan_gives_the_laurent_scans_answers():
+    hidden = sj.register(_vonwagner_hidden("laurent-hidden-2"))
+    try:
+        rng = np.random.default_rng(14)
+        p = R.random_params("vonwagner", rng, 512, exclude=("Omega",))
+        search = sj.Search()
+        scan = tuple(float(x) for x in search.scan(1e-2, 1e4))
+        out = {}
+        for mdl in (model("vonwagner"), hidden):
+            values, shape = mdl.resolve(p, exclude=("Omega",))
+            static = (mdl, "Omega", scan, True, search.rtol)
+            out[mdl.name] = batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape, 512)
+        (v1, st1, ch1, fb1), (v2, st2, ch2, fb2) = out["vonwagner"], out[hidden.name]
+        np.testing.assert_array_equal(st1, st2)
+        np.testing.assert_array_equal(ch1, ch2)
+        keep = (fb1 == 0) & (fb2 == 0) & (st1 == sj.Status.CROSSING)
+        assert keep.sum() > 100
+        np.testing.assert_allclose(v1[keep], v2[keep], rtol=1e-9)
+        ref = sj.Options(method="eigenvalues").critical_result(hidden, "Omega", 1e-2, 1e4, **p)
+        fast = sj.critical_result(hidden, "Omega", 1e-2, 1e4, **p)
+        np.testing.assert_array_equal(fast.status, ref.status)
+        crossing = fast.status == sj.Status.CROSSING
+        np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
+    finally:
+        unregister(hidden.name)
