@@ -222,3 +222,27 @@ def test_general_scan_gives_the_laurent_scans_answers():
         np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
     finally:
         unregister(hidden.name)
+
+
+def test_coarse_hurwitz_bound_decides_only_what_the_fine_one_decides():
+    # the scan's bound (3 R + 8) eps T_S is at least the first-order bound of
+    # the tier-1 test, so whatever it decides the fine test decides alike
+    from squealjax.kernels import quartic
+
+    rng = np.random.default_rng(15)
+    n = 200_000
+    # two complex pairs sigma_j +- i w_j, one of them lightly damped or
+    # lightly unstable (|sigma| down to 1e-14 w): H3 a small difference of large terms
+    w = 10.0 ** rng.uniform(-1, 3, (2, n))
+    sigma = np.stack([-np.abs(rng.normal(size=n)) * w[0] * 10.0 ** rng.uniform(-3, 0, n),
+                      rng.choice([-1.0, 1.0], n) * w[1] * 10.0 ** rng.uniform(-14, -1, n)])
+    p, q = -2.0 * sigma, sigma**2 + w**2  # factors x^2 + p x + q
+    c = np.stack([np.ones(n), p[0] + p[1], q[0] + q[1] + p[0] * p[1], p[0] * q[1] + p[1] * q[0], q[0] * q[1]])
+    sums = np.abs(c) * (1.0 + rng.uniform(0, 1e3, c.shape) * (rng.uniform(size=c.shape) < 0.1))
+    c, sums = tuple(jnp.asarray(x) for x in c), tuple(jnp.asarray(x) for x in sums)
+    for rounding in (12.0, 60.0):
+        s_coarse, u_coarse = (np.asarray(x) for x in quartic._hurwitz_decided_by_sums(c, sums, rounding))
+        _, s_fine, u_fine = (np.asarray(x) for x in quartic._hurwitz_of_shifted(c, sums, rounding=rounding))
+        assert not (s_coarse & ~s_fine).any() and not (u_coarse & ~u_fine).any()
+        assert s_coarse.any() and u_coarse.any()
+        assert (s_coarse | u_coarse).mean() > 0.9 * (s_fine | u_fine).mean()

@@ -207,8 +207,7 @@ def _laurent_classifier(model, over, params, scan):
 
         c = tuple(at(ci, 0, xs) for ci in shifted)
         sums = tuple(at(ci, 1, ax) for ci in shifted)
-        _, stable, unstable = quartic._hurwitz_of_shifted(c, sums, rounding=rounding)
-        return stable, unstable
+        return quartic._hurwitz_decided_by_sums(c, sums, rounding)
 
     return classify
 

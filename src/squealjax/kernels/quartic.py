@@ -396,6 +396,26 @@ def _shifted_hurwitz(a, sums, s, one_division=False):
     return _hurwitz_of_shifted(_taylor_shift(a, s), _taylor_shift(sums, s), one_division=one_division)
 
 
+def _hurwitz_decided_by_sums(c, shifted_sums, rounding):
+    """``(certainly_stable, certainly_unstable)`` of :func:`_hurwitz_of_shifted`
+    with a coarser bound for ``H3`` that costs a third of the operations: with
+    ``|c_i| <= S_i`` its first-order bound is at most
+    ``(3 rounding + HURWITZ_ROUNDING) eps T_S``, ``T_S = S3 S2 S1 + S4 S1^2 +
+    S3^2 S0`` (the same bound where no coefficient cancels, ``S_i = |c_i|``,
+    as for von Wagner's model)."""
+    c4, c3, c2, c1, c0 = c
+    s4, s3, s2, s1, s0 = shifted_sums
+    sg = jnp.where(c4 < 0, -1.0, 1.0)
+    c4, c3, c2, c1, c0 = (sg * x for x in (c4, c3, c2, c1, c0))
+    h3 = c3 * c2 * c1 - c4 * c1 * c1 - c3 * c3 * c0
+    bh = (BAND_FACTOR * (3.0 * rounding + HURWITZ_ROUNDING) * _EPS) * (s3 * s2 * s1 + s4 * s1 * s1 + s3 * s3 * s0)
+    band = BAND_FACTOR * rounding * _EPS
+    b0, b1, b3 = band * s0, band * s1, band * s3
+    pos = (c0 > b0) & (c1 > b1) & (c3 > b3)
+    neg = (c0 < -b0) | (c1 < -b1) | (c3 < -b3)
+    return pos & (h3 > bh), neg | (pos & (h3 < -bh))
+
+
 def _hurwitz_of_shifted(c, shifted_sums, rounding=COEFFICIENT_ROUNDING, one_division=False):
     """:func:`_shifted_hurwitz` from the shifted coefficients ``c = (c4, ..., c0)``
     and bounds of their abs-sums, each ``c_i`` computed with absolute error at
