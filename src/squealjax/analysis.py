@@ -203,7 +203,8 @@ class Options:
             counts.append(int(open_.size))
             if open_.size:
                 code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (model,), values, shape,
-                                                self.stability_chunk_size, at=open_, spread=True)
+                                                self.stability_chunk_size, at=open_, spread=True,
+                                                min_chunk=batching.FALLBACK_MIN_CHUNK)
                 open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
             counts.append(int(open_.size))
             if open_.size:
@@ -252,7 +253,8 @@ class Options:
             slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
             if slow.size:  # slow crossings: the same kernel with more ITP steps
                 v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
-                                                  self.chunk_size, at=slow, spread=True)
+                                                  self.chunk_size, at=slow, spread=True,
+                                                  min_chunk=batching.FALLBACK_MIN_CHUNK)
                 value[slow], status[slow], changes[slow], fallback[slow] = v, st, ch, fb
             redo = np.flatnonzero(fallback != critical_hurwitz.FALLBACK_NONE)
             if redo.size:

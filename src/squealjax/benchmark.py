@@ -267,7 +267,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 
     # -- critical speed -----------------------------------------------------
     cpoints = make_points(n_crit, seed=2, omega=False)
-    res, first, best = timed(lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), max(1, reps // 2))
+    res, first, best = timed(lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), reps)
     sub_ref = {k: v[:n_crit_ref] for k, v in cpoints.items()}
     ref_res, rfirst, rbest = timed(
         lambda: sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **sub_ref), 0)

@@ -204,8 +204,11 @@ class ResultWriter:
                 dtype=dtype,
                 fillvalue=spec.fill,
                 chunks=_storage_chunks(shape, spec.trailing, dtype.itemsize, unit),
+                # gzip (readable everywhere) at level 1: 2% larger files
+                # than level 4 for a critical map, and the writer thread
+                # takes less of the cores the kernels share with it
                 compression="gzip",
-                compression_opts=4,
+                compression_opts=1,
                 shuffle=True,
             )
             ds.attrs["units"] = spec.units

@@ -27,6 +27,10 @@ from squealjax.devices import IN_FLIGHT_PER_DEVICE, compute_devices
 DEFAULT_CHUNK_SIZE = 1 << 14
 #: Default chunk of the stability classification (see ``Options.stability_chunk_size``).
 CLASSIFICATION_CHUNK_SIZE = 1 << 16
+#: ``min_chunk`` of the fast kernels' second passes (points the first pass
+#: left open): running 1024 points where 3 need it costs ~1 ms, compiling
+#: another shape ~2 s.
+FALLBACK_MIN_CHUNK = 1 << 10
 
 
 @functools.lru_cache(maxsize=256)
@@ -94,6 +98,7 @@ def evaluate(
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     at: np.ndarray | None = None,
     spread: bool = False,
+    min_chunk: int = 1,
 ):
     """Evaluate ``point_fn(*static, point_params)`` at every point of ``shape``.
 
@@ -112,6 +117,10 @@ def evaluate(
             once on two devices can hold every pool thread while waiting
             (observed: ``dgeev`` on a 2-thread pool, a deadlock).
             ``tests/test_devices.py`` checks the spread kernels' jaxprs.
+        min_chunk: pad a call of fewer points to this many (at most
+            ``chunk_size``): a cheap kernel's fallback passes on a few
+            points then share one compiled shape instead of compiling once
+            per power of two (each ~2 s for the critical kernel).
 
     Returns:
         The kernel's outputs as numpy arrays of shape ``shape + per-point
@@ -130,7 +139,7 @@ def evaluate(
     if not varying_full:  # a single point: vmap still needs one mapped axis
         name = next(iter(fixed))
         varying_full = {name: fixed.pop(name).reshape(1)}
-    size = padded_size(total, chunk_size)
+    size = max(padded_size(total, chunk_size), min(min_chunk, chunk_size))
     starts = range(0, total, size)
     # Several chunks: dealt out to the CPU devices (one per core, see
     # squealjax.devices) in turn, a few in flight per device, so the cores
