@@ -104,7 +104,7 @@ ITP_POWER = 2.0
 #: bracket); ITP not converged in the steps given (rerun with more).
 FALLBACK_NONE, FALLBACK_REFERENCE, FALLBACK_STEPS = 0, 1, 2
 #: ITP steps per point in the first pass: vmapped, every point runs all of
-#: them (~19 ns each per point), so the count is what von Wagner's crossings
+#: them (~16 ns each per point), so the count is what von Wagner's crossings
 #: need: at most 7-8 on 65536 random points (rtol 1e-10 and 1e-12; the
 #: noise stop ends most searches), 41% of them unconverged after 6.
 ITP_STEPS = 10
