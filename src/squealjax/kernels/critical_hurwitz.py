@@ -13,7 +13,8 @@ test's rounding bound). The reference rule's tolerance is ``base * kappa``
 model), so the two classifications differ only where a scan value's growth
 rate lies in ``(base, base * kappa]``: for ``kappa = 1.0024`` (the largest
 measured on random von Wagner points) an interval ~1e-11 1/s wide. The scan is
-a ``fori_loop`` over its values, :data:`SCAN_UNROLL` values a pass, each pass
+a ``fori_loop`` over its values, :data:`SCAN_UNROLL` values a pass
+(:data:`GENERAL_SCAN_UNROLL` for the general scan), each pass
 one fused elementwise loop over the chunk's points (vmapping over the scan
 instead materialises a dozen ``(points, scan)`` intermediates: 3x slower,
 measured).
@@ -116,11 +117,14 @@ LONG_ITP_STEPS = 48
 
 #: Scan values per pass of the scan's loop. One value per pass streams every
 #: point's loop-invariant inputs (~20-30 arrays) from memory for ~75-260
-#: operations: memory-bound. Sixteen per pass read them once for all
-#: sixteen (von Wagner, 65536 points, one core: 975 -> 372 ns a point for
-#: the Laurent scan, 980 -> 569 for the general one; 32 was no faster, and
-#: the general scan 4x slower).
+#: operations: memory-bound. Several per pass read them once for all of
+#: them (von Wagner, 65536 points, one core, whole kernel: Laurent scan
+#: 1180 -> 625 ns a point with 16, 32 no faster). The general scan rebuilds
+#: the model at every value, and XLA's fusion then copies the model into
+#: each unrolled value's consumers: 1254 ns with 1, 859 with 4, 808 with 8,
+#: 3944 with 16; 4 leaves a margin for builders longer than von Wagner's.
 SCAN_UNROLL = 16
+GENERAL_SCAN_UNROLL = 4
 
 __all__ = [
     "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
@@ -248,7 +252,10 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     bits = MAX_SCAN_POINTS.bit_length()  # scan index + 1 and change count fit
 
     classify = _laurent_classifier(model, over, params, scan_values)
+    unroll = SCAN_UNROLL
     if classify is None:
+        unroll = GENERAL_SCAN_UNROLL
+
         def classify(i):
             return _classify(model, over, params, scan[i])
 
@@ -267,7 +274,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         band = band | (~(stable | unstable)).astype(jnp.int64)
         return first1 | (changes << bits) | (u << (2 * bits)) | (band << (2 * bits + 1))
 
-    state = jax.lax.fori_loop(0, size, scan_step, jnp.int64(0), unroll=SCAN_UNROLL)
+    state = jax.lax.fori_loop(0, size, scan_step, jnp.int64(0), unroll=unroll)
     first = (state & ((1 << bits) - 1)).astype(jnp.int32) - 1
     changes = ((state >> bits) & ((1 << bits) - 1)).astype(jnp.int32)
     band = ((state >> (2 * bits + 1)) & 1) == 1
