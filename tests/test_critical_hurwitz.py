@@ -254,6 +254,36 @@ def test_no_recompilation_on_later_chunks():
         jax.monitoring.unregister_event_duration_listener(listener)
 
 
+def test_second_passes_on_few_points_share_one_compiled_shape():
+    # evaluate(at=..., min_chunk=m) pads 3 and 17 points alike to m: one
+    # compilation for both (without it, one per power of two), same answers
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    mdl = model("vonwagner")
+    rng = np.random.default_rng(9)
+    p = R.random_params("vonwagner", rng, 100, exclude=("Omega",))
+    values, shape = mdl.resolve(p, exclude=("Omega",))
+    scan = tuple(float(x) for x in sj.Search(scan_points=16).scan(1e-2, 1e4))
+    static = (mdl, "Omega", scan, True, 1e-12)
+    kernel = critical_hurwitz.critical_point_hurwitz_long
+    whole = batching.evaluate(kernel, static, values, shape, 128)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for at in (np.arange(3), np.arange(40, 57)):
+            part = batching.evaluate(kernel, static, values, shape, 128, at=at, min_chunk=64)
+            for a, b in zip(part, whole):
+                np.testing.assert_array_equal(a, b[at])
+        assert len(compiles) == 1
+        batching.evaluate(kernel, static, values, shape, 128, at=np.arange(5), min_chunk=64)
+        assert len(compiles) == 1
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
 def test_tier_1b_decides_the_lightly_unstable_points():
     # growth rates between the base tolerance and its kappa cap (2.8% of these
     # points) are decided by tier 1 with the estimated kappa: ~none stay open
