@@ -74,7 +74,7 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
     assert int(one["count"]) == 1 and int(two["count"]) == 2
     assert all(d == {0} for d in one["devices"].values())
     # chunks of every LAPACK-free kernel dealt out to both devices in turn ...
-    for name in ("critical_point_hurwitz", "eigenvalues", "hurwitz_class"):
+    for name in ("critical_point_hurwitz", "eigenvalues", "hurwitz_class_checked"):
         assert two["devices"][name] == {0, 1}, name
     # ... and the LAPACK reference kernel kept on one
     assert two["devices"]["eigenvalue_indicator"] == {0}
@@ -205,7 +205,7 @@ def test_spread_kernels_call_no_lapack(name):
     mdl = sj.model(name)
     # the walk finds LAPACK where it is: the reference kernel
     assert "eig" in _kernel_primitives(pointwise.eigenvalues, (mdl,), mdl)
-    for fn in (quartic.hurwitz_class, quartic.hurwitz_class_1b, quartic.eigenvalues, quartic.least_stable):
+    for fn in (quartic.hurwitz_class, quartic.hurwitz_class_checked, quartic.hurwitz_class_1b, quartic.eigenvalues, quartic.least_stable):
         assert not LAPACK_PRIMITIVES & _kernel_primitives(fn, (mdl,), mdl), fn.__name__
     over = next(p for p in ("Omega", "mu", "alpha") if p in mdl.parameter_names)
     scan = tuple(float(x) for x in sj.Options().search.scan(1e-2, 1e4))

@@ -189,3 +189,25 @@ def test_errors_are_value_errors_and_squealjax_errors():
         sj.eigenvalues("vonwagner", Omega=-1.0)
     with pytest.raises(sj.SquealjaxError):
         sj.critical("vonwagner", "Omega", 2.0, 1.0)
+
+
+def test_is_stable_checks_bounds_inside_its_kernel_with_the_same_messages():
+    # the fast path checks values in the tier-1 kernel and then reports the
+    # first bad value exactly as Model.check_value does
+    import squealjax as sj
+
+    good = np.linspace(1e6, 1e7, 5000)
+    cases = [
+        ({"k": np.r_[good, -1.0]}, "'k' of model 'vonwagner' = -1.0 N/m is outside its physical range [0, inf)"),
+        ({"mu": np.r_[np.full(3000, 0.5), np.nan]}, "'mu' of model 'vonwagner' must be finite, got nan"),
+        ({"Omega": np.r_[np.inf, np.ones(10)]}, "'Omega' of model 'vonwagner' must be finite, got inf"),
+        ({"r": 0.0, "Omega": np.ones(7)}, "'r' of model 'vonwagner' = 0.0 m is outside its physical range (0, inf)"),
+    ]
+    for params, message in cases:
+        with pytest.raises(sj.ParameterError) as info:
+            sj.is_stable("vonwagner", **params)
+        assert message in str(info.value)
+    # the reference path checks before computing, with the same message
+    with pytest.raises(sj.ParameterError, match="outside its physical range"):
+        sj.Options(method="eigenvalues").is_stable("vonwagner", k=np.r_[good, -1.0])
+    assert sj.is_stable("vonwagner", k=good).shape == good.shape

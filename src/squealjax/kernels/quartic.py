@@ -166,6 +166,7 @@ __all__ = [
     "BAND_FACTOR",
     "COEFFICIENT_ROUNDING",
     "FALLBACK_BUFFER",
+    "CLASS_INVALID",
     "CLASS_OPEN",
     "CLASS_STABLE",
     "CLASS_UNSTABLE",
@@ -916,6 +917,8 @@ KAPPA_TRUSTED = 10.0
 KAPPA_MARGIN = 0.5
 #: Codes of :func:`tier1_class`.
 CLASS_STABLE, CLASS_UNSTABLE, CLASS_OPEN = 0, 1, 2
+#: :func:`hurwitz_class_checked`: a parameter value non-finite or out of bounds.
+CLASS_INVALID = 3
 
 
 def tier1_class(M, D, K):
@@ -979,6 +982,16 @@ def tier1b_class(M, D, K):
 def hurwitz_class(model, params):
     """Per-point kernel: :func:`tier1_class` of a 2-DOF model at ``params``."""
     return tier1_class(*model.entries(params))
+
+
+def hurwitz_class_checked(model, params):
+    """:func:`hurwitz_class` with the parameter checks of
+    :meth:`squealjax.models.Model.check_value` in the same fused loop:
+    :data:`CLASS_INVALID` where a value is non-finite or out of bounds (a
+    few comparisons a parameter, instead of the caller's two passes of
+    min and max over every array: ~4 ms per 2^20 points of 6 parameters)."""
+    code = tier1_class(*model.entries(params))
+    return jnp.where(model.in_bounds(params), code, CLASS_INVALID).astype(jnp.int8)
 
 
 def hurwitz_class_1b(model, params):

@@ -156,8 +156,16 @@ class Model:
                 f"{label} = {float(bad)!r} {p.unit} is outside its physical range {p.bounds_text()}"
             )
 
+    def in_bounds(self, params: Mapping[str, jnp.ndarray]) -> jnp.ndarray:
+        """Bool (pure, traceable): every value in ``params`` finite and within
+        its physical bounds (what :meth:`check_value` checks), elementwise."""
+        ok = True
+        for name, value in params.items():
+            ok = ok & jnp.isfinite(value) & self.parameter(name).contains(value)
+        return jnp.asarray(ok)
+
     def resolve(
-        self, params: Mapping[str, object], *, exclude: Iterable[str] = ()
+        self, params: Mapping[str, object], *, exclude: Iterable[str] = (), check: bool = True
     ) -> tuple[dict[str, np.ndarray], tuple[int, ...]]:
         """Check user parameter values and fill in defaults.
 
@@ -165,6 +173,11 @@ class Model:
             params: ``{name: scalar or array}`` as given by the caller.
             exclude: names the caller will supply later (a swept parameter);
                 they are neither required nor filled.
+            check: check every value against its physical bounds (names and
+                types are always checked). ``False`` only for callers that
+                check the values themselves, e.g. inside a kernel with
+                :meth:`in_bounds`, and then call :meth:`check_value` for
+                the error message.
 
         Returns:
             ``(values, shape)``: float64 numpy arrays for every parameter
@@ -182,7 +195,8 @@ class Model:
                 raise ParameterError(
                     f"parameter {name!r} of model {self.name!r} must be a number or an array of numbers, got {raw!r}"
                 ) from exc
-            self.check_value(name, arr)
+            if check:
+                self.check_value(name, arr)
             values[name] = arr
         try:
             shape = np.broadcast_shapes(*(v.shape for v in values.values())) if values else ()
