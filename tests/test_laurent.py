@@ -31,6 +31,7 @@ from squealjax.models import model, unregister
 from squealjax.models.laurent import Laurent, NotLaurent
 
 MODELS = ["vonwagner", "shin", "hoffmann", "popp", "popp-preload"]
+EPS = float(np.finfo(np.float64).eps)
 
 
 def _value(p: Laurent, x: float) -> float:
@@ -44,8 +45,13 @@ def test_laurent_arithmetic_matches_numbers():
     for v in (0.3, 1.7, 25.0):
         expect = (3 * v + 2) * (v - 1 / v) / 4 - v**2 + 5 / (2 * v) ** 2 + 2 * v
         assert _value(p, v) == pytest.approx(expect, rel=1e-14)
-    assert (x * 0).terms == {} and (x - x).terms == {}  # exact Python zeros are dropped
+    assert (x * 0).terms == {}  # a structural zero (a Python 0 of magnitude 0) is dropped
+    assert (x - x).terms == {1: 0.0} and (x - x).mags == {1: 2.0}  # a cancelled one keeps its magnitude
     assert (x**-2).terms == {-2: 1.0} and (x**2.0).terms == {2: 1.0}
+    # magnitudes bound what a coefficient was computed from; depth counts operations
+    c = 1e9 * x - (1e9 - 1.0) * x
+    assert c.terms == {1: 1.0} and c.mags == {1: 2e9 - 1.0} and c.depth >= 1
+    assert (x * x).depth >= 1 and ((x * x) / (2.0 * x)).mags == {1: 0.5}
     # arrays (numpy and JAX) as coefficients, on either side
     q = np.array([1.0, 2.0]) * x + jnp.array([3.0, 4.0])
     np.testing.assert_array_equal(q.terms[1], [1.0, 2.0])
@@ -58,6 +64,9 @@ def test_laurent_arithmetic_matches_numbers():
     lambda x: (1.0 + x) ** -1,
     lambda x: float(x),
     lambda x: bool(x),
+    lambda x: x == 0.0,
+    lambda x: x != 1.0,
+    lambda x: jnp.where(x == 0, 1.0, 2.0),
 ])
 def test_what_leaves_laurent_polynomials_raises(bad):
     with pytest.raises(TypeError):
@@ -91,8 +100,11 @@ def test_laurent_entries_rebuild_the_model(name):
         rebuilt = lq.entries_at(x)
         for E, F, L in zip(direct, rebuilt, laurent):
             for e, f, poly in zip(E, F, L):
-                scale = sum(np.abs(np.asarray(c)) * np.abs(np.asarray(x)) ** k for k, c in poly.terms.items())
-                np.testing.assert_array_less(np.abs(np.asarray(e) - np.asarray(f)), 1e-14 * scale + 1e-300)
+                # both within depth * eps of the exact entry, relative to its magnitude,
+                # plus the rebuild's evaluation (powers and the sum over them)
+                scale = sum(np.asarray(m) * np.abs(np.asarray(x)) ** k for k, m in poly.mags.items())
+                allowed = (2 * poly.depth + 2 * max((abs(k) for k in poly.terms), default=0) + len(poly.terms)) * EPS
+                np.testing.assert_array_less(np.abs(np.asarray(e) - np.asarray(f)), allowed * scale + 1e-300)
     if name == "hoffmann":  # its builder calls jnp.zeros_like(M): only stacked matrices do
         assert accepted == 0
     else:
@@ -108,8 +120,13 @@ def test_vonwagner_is_laurent_in_omega_and_structural_zeros_are_dropped():
     assert all(e.powers == (0,) for e in K)
     lq = quartic_laurent.LaurentQuartic((M, D, K))
     assert lq.powers == (-1, 0, 1, 2)
-    # the abs-sums are sums of |products|: the Omega^2 term of a2 is Phi^2
-    assert float(lq.coefficients[2][2][0]) == pytest.approx(0.32**2, rel=1e-15)
+    # a2's Omega^2 term is Phi^2 (D12 D21 = -Phi^2 Omega^2, subtracted), its bound the same
+    value, bound = lq.coefficients[2][2]
+    assert float(value) == pytest.approx(0.32**2, rel=1e-15) and float(bound) == pytest.approx(0.32**2, rel=1e-15)
+    # a1's Omega^1 term: -D12 K21 - K12 D21 = Phi (|K21| + K12): no cancellation, bound = value
+    value, bound = lq.coefficients[3][1]
+    assert float(value) > 0 and float(bound) == pytest.approx(float(value), rel=1e-15)
+    assert lq.depth == 4  # D11: (2 r) Omega, a division, two additions
 
 
 def _vonwagner_hidden(name):
@@ -246,3 +263,77 @@ def test_coarse_hurwitz_bound_decides_only_what_the_fine_one_decides():
         assert not (s_coarse & ~s_fine).any() and not (u_coarse & ~u_fine).any()
         assert s_coarse.any() and u_coarse.any()
         assert (s_coarse | u_coarse).mean() > 0.9 * (s_fine | u_fine).mean()
+
+
+def _user_model(name, build, parameters, **kw):
+    return sj.register(sj.Model(name=name, title="test", reference="test", ndof=2, parameters=parameters,
+                                matrices=build, **kw))
+
+
+def test_entry_powers_that_meet_only_zeros_and_cancelling_builders():
+    # K12 = x (circulatory) never reaches the quartic's powers on its own
+    def circulatory(p):
+        M = sj.matrix([[p["m"], 0.0], [0.0, p["m"]]])
+        D = sj.matrix([[p["c"], 0.0], [0.0, p["c"]]])
+        return M, D, sj.matrix([[p["k"], p["kc"]], [-p["kc"], p["k"]]])
+
+    # K12 = x A - x B with A ~ B: the coefficient is 1, the builder's terms 1e9
+    def cancelling(p):
+        e = p["x"] * p["A"] - p["x"] * p["B"]
+        M = sj.matrix([[1.0, 0.0], [0.0, 1.0]])
+        D = sj.matrix([[p["c"], 0.0], [0.0, p["c"]]])
+        return M, D, sj.matrix([[1.0, e], [-e, 1.0]])
+
+    P = sj.Parameter
+    circ = _user_model("laurent-circ", circulatory, (P("m", "kg", 1.0, "m", 0.0, lower_open=True),
+                       P("c", "-", 0.1, "c", 0.0), P("k", "-", 100.0, "k", 0.0), P("kc", "-", 1.0, "kc", 0.0)))
+    canc = _user_model("laurent-cancel", cancelling, (P("x", "-", 1.0, "x", 0.0, lower_open=True),
+                       P("A", "-", 1e9, "a", 0.0), P("B", "-", 1e9 - 1.0, "b", 0.0), P("c", "-", 1.0, "c", 0.0)))
+    try:
+        cval = 1.0 + 2.0**-24  # a crossing just above x = c, where the builder rounds most
+        for mdl, over, lo, hi, kw in [(circ, "kc", 0.1, 10.0, {}),
+                                      (canc, "x", cval + 1.5e-8, 1.5, {"c": cval})]:
+            fast = sj.critical_result(mdl, over, lo, hi, **kw)
+            ref = sj.Options(method="eigenvalues").critical_result(mdl, over, lo, hi, **kw)
+            assert fast.status == ref.status == sj.Status.CROSSING
+            np.testing.assert_allclose(fast.value, ref.value, rtol=1e-9)
+        values, _ = canc.resolve({"c": cval}, exclude=("x",))
+        lq = quartic_laurent.laurent_quartic(canc, "x", values)
+        assert lq is not None and float(lq.entries[2][1].mags[1]) > 1e9  # the bound sees the builder's terms
+        scan = tuple(cval + k * 1e-9 for k in range(-60, 61, 3))
+        flags = _both_scans(canc, "x", scan, {"c": np.array([cval])})[0]
+        s0, u0, s1, u1 = (flags[:, j] for j in range(4))
+        assert not ((s0 & u1) | (u0 & s1)).any()
+    finally:
+        unregister(circ.name)
+        unregister(canc.name)
+
+
+def test_a_dependent_default_beyond_laurent_arithmetic_means_the_general_scan():
+    def build(p):
+        M = sj.matrix([[1.0, 0.0], [0.0, 1.0]])
+        D = sj.matrix([[p["c"], 0.0], [0.0, p["c"]]])
+        return M, D, sj.matrix([[p["k"], p["kc"]], [-p["kc"], p["k"] + p["kc"]]])
+
+    P = sj.Parameter
+    mdl = _user_model("laurent-depdef", build, (P("k", "-", 100.0, "k", 0.0), P("kc", "-", 1.0, "kc", 0.0),
+                      P("c", "-", 0.1, "c", 0.0, default_rule="0.01*sqrt(k)")),
+                      dependent_defaults={"c": lambda p: 0.01 * jnp.sqrt(p["k"])})
+    try:
+        assert mdl.laurent_entries({"kc": jnp.float64(5.0)}, "k") is None
+        assert mdl.laurent_entries({"k": jnp.float64(5.0)}, "kc") is not None
+        fast = sj.critical_result(mdl, "k", 1.0, 1e4, kc=np.array([0.5, 5.0]))
+        ref = sj.Options(method="eigenvalues").critical_result(mdl, "k", 1.0, 1e4, kc=np.array([0.5, 5.0]))
+        np.testing.assert_array_equal(fast.status, ref.status)
+        np.testing.assert_array_equal(np.isnan(fast.value), np.isnan(ref.value))
+    finally:
+        unregister(mdl.name)
+
+
+def test_negative_powers_and_scans_reaching_zero_take_the_general_scan():
+    mdl = model("vonwagner")
+    values, _ = mdl.resolve({}, exclude=("Omega",))
+    assert critical_hurwitz._laurent_classifier(mdl, "Omega", values, (1.0, 2.0)) is not None
+    assert critical_hurwitz._laurent_classifier(mdl, "Omega", values, (0.0, 2.0)) is None  # 1/Omega at 0
+    values, _ = model("shin").resolve({}, exclude=("N",))
+    assert critical_hurwitz._laurent_classifier(model("shin"), "N", values, (0.0, 2.0)) is not None

@@ -178,16 +178,19 @@ def _laurent_classifier(model, over, params, scan):
     not each scan value's own ``base`` (which would need the state matrix's
     norm at every value): the scan then classifies as the per-value test
     except where a scan value's ``max Re(lambda)`` lies between ``base(x)``
-    and ``s`` (a window of a few 1e-9 1/s). The bracket's ends are
-    re-evaluated with ``base(x)`` by the refinement, which flags a bracket
-    whose ends disagree, so such a window can only go unseen where it is
-    the point's only unstable (or only stable) stretch of the scan.
+    and ``s``, a window of the tolerance's own size (~1e-9 1/s for von
+    Wagner's model, whose ``base`` changes monotonically and by a factor of
+    ~3 over 1e-2..1e4; a model whose norm peaks inside the scan has a wider
+    one). The first bracket's ends are re-evaluated with ``base(x)`` by the
+    refinement, which flags a bracket whose ends disagree; a window inside
+    the scan elsewhere goes unseen, and can change the stability-change
+    count, or the status where it is the point's only unstable stretch.
     """
     if isinstance(scan, jax.core.Tracer):
         return None
     values = np.asarray(scan, dtype=np.float64)
     lq = quartic_laurent.laurent_quartic(model, over, params)
-    if lq is None or (min(lq.powers) < 0 and values.min() <= 0):
+    if lq is None or (min(lq.all_powers) < 0 and values.min() <= 0):
         return None
     lo, hi = float(values[0]), float(values[-1])
 

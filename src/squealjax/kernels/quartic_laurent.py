@@ -21,12 +21,15 @@ absolute values of its product terms) is replaced by one counted for this
 evaluation, :func:`rounding`: a product term of ``a_ik`` is a product of
 two entry coefficients (1 rounding), summed with the others of its power
 (``n - 1``); the shift by ``s`` (powers of ``s`` and binomials: 4, one
-product, 4 additions); the evaluation at ``x`` (the power ``x^k``, one
-product, ``K - 1`` additions over the ``K`` powers); and
-:data:`ENTRY_ROUNDINGS` per entry for the difference between the entries
-rebuilt from their coefficients and those the builder computes at ``x``
-directly (each product term holds two entries). The abs-sums ``S_ik`` are
-the sums of ``|terms|`` per power, so ``sum_k S_ik |x|^k`` bounds the direct
+product, 4 additions); the evaluation at ``x`` (the power ``x^k``, ``|k|``
+roundings, one product, ``K - 1`` additions over the ``K`` powers); and
+``4 * depth`` for the entries: the builder's entries at ``x`` and the
+coefficients here are each within ``depth * eps`` of the exact Laurent
+entries, relative to their magnitudes (:mod:`squealjax.models.laurent`:
+the builder's intermediates are bounded too, so a builder that cancels
+inside a coefficient widens the band instead of breaking the bound), and
+each product term holds two entries. The abs-sums ``S_ik`` are the sums of
+the terms' magnitudes per power, so ``sum_k S_ik |x|^k`` bounds the direct
 evaluation's ``S_i`` from above.
 """
 
@@ -38,14 +41,7 @@ import numpy as np
 
 from squealjax.models.laurent import Laurent
 
-__all__ = ["ENTRY_ROUNDINGS", "LaurentQuartic", "laurent_quartic"]
-
-#: Roundings allowed between an entry as the builder computes it at ``x``
-#: and the same entry rebuilt from its Laurent coefficients (both are the
-#: builder's arithmetic in another order): von Wagner's entries take at most
-#: 7 operations, so 16 leaves room for models with longer expressions.
-ENTRY_ROUNDINGS = 16
-
+__all__ = ["LaurentQuartic", "laurent_quartic", "power_values", "powers_table"]
 
 def _products(plus, minus):
     """``{power: (value, abs_sum)}`` of ``sum(x*y for plus) - sum(x*y for minus)``
@@ -55,11 +51,13 @@ def _products(plus, minus):
         for x, y in pairs:
             for j, a in x.terms.items():
                 for k, b in y.terms.items():
-                    terms.setdefault(j + k, []).append((sign, a * b))
+                    # the bound: the entries' magnitudes, which cover any
+                    # cancellation inside the builder's own coefficients
+                    terms.setdefault(j + k, []).append((sign, a * b, x.mags[j] * y.mags[k]))
     out = {}
     for power, ts in terms.items():
-        value = sum((t if sg > 0 else -t for sg, t in ts[1:]), ts[0][1] if ts[0][0] > 0 else -ts[0][1])
-        bound = sum((abs(t) for _, t in ts[1:]), abs(ts[0][1]))
+        value = sum((t if sg > 0 else -t for sg, t, _ in ts[1:]), ts[0][1] if ts[0][0] > 0 else -ts[0][1])
+        bound = sum((m for _, _, m in ts[1:]), ts[0][2])
         out[power] = (value, bound)
     return out, max((len(ts) for ts in terms.values()), default=0)
 
@@ -85,21 +83,29 @@ class LaurentQuartic:
         ]
         self.coefficients = tuple(p[0] for p in parts)
         self.max_terms = max(p[1] for p in parts)
+        self.depth = max(e.depth for X in entries for e in X)
 
     @property
     def powers(self) -> tuple[int, ...]:
+        """Powers of the quartic's coefficients."""
         return tuple(sorted({k for c in self.coefficients for k in c}))
+
+    @property
+    def all_powers(self) -> tuple[int, ...]:
+        """Powers of the coefficients and of the entries (an entry's power may
+        meet only structural zeros and so not reach the quartic)."""
+        return tuple(sorted(set(self.powers) | {k for X in self.entries for e in X for k in e.terms}))
 
     def entries_at(self, x, xp=None):
         """``(M, D, K)`` entry tuples at ``x`` (a number or an array; zeros as
-        0.0); ``xp``: ``{k: x^k}`` for :attr:`powers`, if already computed."""
-        xp = xp if xp is not None else power_values(x, self.powers)
+        0.0); ``xp``: ``{k: x^k}`` for :attr:`all_powers`, if already computed."""
+        xp = xp if xp is not None else power_values(x, self.all_powers)
         return tuple(tuple(_evaluate(e.terms, xp) for e in X) for X in self.entries)
 
     def at(self, x, xp=None):
         """``((a4, ..., a0), (S4, ..., S0))`` at ``x`` (``x > 0`` where a
         negative power appears): the coefficients and bounds of their abs-sums."""
-        xp = xp if xp is not None else power_values(x, self.powers)
+        xp = xp if xp is not None else power_values(x, self.all_powers)
         ax = {k: abs(v) for k, v in xp.items()}
         return (tuple(_evaluate({k: v for k, (v, _) in c.items()}, xp) for c in self.coefficients),
                 tuple(_evaluate({k: b for k, (_, b) in c.items()}, ax) for c in self.coefficients))
@@ -126,7 +132,7 @@ class LaurentQuartic:
         coefficient evaluated at a scan value, counted as in the module docstring."""
         powers = self.powers
         power = max((abs(k) for k in powers), default=0)  # x^k: |k| roundings at most
-        return float(self.max_terms + 9 + power + len(powers) + 2 * ENTRY_ROUNDINGS)
+        return float(self.max_terms + 9 + power + len(powers) + 4 * self.depth)
 
 
 def _evaluate(terms, xp):

@@ -270,10 +270,10 @@ class Model:
         then not Laurent in ``over`` as far as kernels can tell.
         """
         self.parameter(over)
-        full = self.complete({**params, over: Laurent.variable()})
         token = _UNSTACKED.set(_LAURENT)
         try:
-            built = self.matrices(full)
+            # the dependent defaults too may use the variable (Phi = 2*Theta)
+            built = self.matrices(self.complete({**params, over: Laurent.variable()}))
         except Exception:  # noqa: BLE001 - anything beyond Laurent arithmetic: not Laurent
             return None
         finally:
