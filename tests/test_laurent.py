@@ -194,24 +194,25 @@ def test_laurent_scan_never_contradicts_the_general_scan(name, over, lo, hi):
 
 def test_laurent_scan_next_to_the_vonwagner_boundary():
     # scan values within 1e-4 .. 1e-8 relative of each point's crossing: no
-    # contradiction anywhere; 1e-4 away always decided, 1e-6 mostly (measured
-    # 87%: the Laurent scan's band is ~4x the general one's, as it allows for
-    # more roundings, see quartic_laurent.LaurentQuartic.rounding; a random
-    # scan value lands this close to a crossing about once in 10^6)
+    # contradiction anywhere; 1e-4 away always decided, 1e-6 mostly (87% of
+    # 48 measured with an earlier, looser bound: the Laurent scan's band is
+    # ~3x the general one's, as it allows for more roundings, see
+    # quartic_laurent.LaurentQuartic.rounding; a random scan value lands this
+    # close to a crossing about once in 10^6)
     rng = np.random.default_rng(13)
     p = R.random_params("vonwagner", rng, 256, exclude=("Omega",))
     res = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     mdl = model("vonwagner")
     factors = [1 - 1e-4, 1 - 1e-6, 1 - 1e-8, 1 + 1e-8, 1 + 1e-6, 1 + 1e-4]
     decided_at_1e6 = []
-    for i in np.flatnonzero(res.status == sj.Status.CROSSING)[:24]:
+    for i in np.flatnonzero(res.status == sj.Status.CROSSING)[:12]:  # one compilation each
         scan = tuple(float(res.value[i] * f) for f in factors)
         flags = _both_scans(mdl, "Omega", scan, {k: v[i : i + 1] for k, v in p.items()})[0]
         s0, u0, s1, u1 = (flags[:, j] for j in range(4))
         assert not ((s0 & u1) | (u0 & s1)).any()
         assert s1[0] and u1[-1]
         decided_at_1e6 += [s1[1], u1[4]]
-    assert len(decided_at_1e6) == 48 and np.mean(decided_at_1e6) > 0.75
+    assert len(decided_at_1e6) == 24 and np.mean(decided_at_1e6) > 0.75
 
 
 def test_general_scan_gives_the_laurent_scans_answers():
