@@ -221,7 +221,8 @@ class Options:
                 open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
             counts.append(int(open_.size))
             if open_.size:
-                margin = batching.evaluate(self.indicator(model), (model,), values, shape, self.chunk_size, at=open_)
+                margin = batching.evaluate(self.indicator(model), (model,), values, shape, self.chunk_size, at=open_,
+                                           min_chunk=batching.REFERENCE_MIN_CHUNK)
                 code[open_] = np.where(margin > 0, quartic.CLASS_UNSTABLE, quartic.CLASS_STABLE)
         return code, tuple(counts)
 
@@ -271,7 +272,8 @@ class Options:
                 value[slow], status[slow], changes[slow], fallback[slow] = v, st, ch, fb
             redo = np.flatnonzero(fallback != critical_hurwitz.FALLBACK_NONE)
             if redo.size:
-                v, st, ch = batching.evaluate(_critical_point, static, values, shape, self.chunk_size, at=redo)
+                v, st, ch = batching.evaluate(_critical_point, static, values, shape, self.chunk_size, at=redo,
+                                              min_chunk=batching.REFERENCE_MIN_CHUNK)
                 value[redo], status[redo], changes[redo] = v, st, ch
         value, status, changes = (x.reshape(shape) for x in (value, status, changes))
         return CriticalResult(value, status, changes, over, lo, hi)

@@ -31,6 +31,10 @@ CLASSIFICATION_CHUNK_SIZE = 1 << 16
 #: left open): running 1024 points where 3 need it costs ~1 ms, compiling
 #: another shape ~2 s.
 FALLBACK_MIN_CHUNK = 1 << 10
+#: ``min_chunk`` of the reference (LAPACK) search on the points a fast
+#: kernel hands over, usually one to three per call: ~1.2 ms a point to run,
+#: ~4 s a shape to compile (a sweep compiled it for 1 and for 2 points).
+REFERENCE_MIN_CHUNK = 4
 
 
 @functools.lru_cache(maxsize=256)
