@@ -180,17 +180,15 @@ class Options:
                 return batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size) <= 0
         # the values' bounds are checked inside the tier-1 kernel (see stability_codes)
         values, shape = mdl.resolve(params, check=False)
-        code, _ = self.stability_codes(mdl, values, shape, checked=True)
+        code, _ = self.stability_codes(mdl, values, shape)
         return (code != quartic.CLASS_UNSTABLE).reshape(shape)
 
-    def stability_codes(self, model: Model, values: dict[str, np.ndarray], shape: tuple[int, ...],
-                        checked: bool = False):
-        """:meth:`is_stable`'s two-DOF stages on resolved ``values``.
-
-        With ``checked``, ``values`` come from ``resolve(..., check=False)``
-        and tier 1 checks them (:func:`quartic.hurwitz_class_checked`): a
-        value out of bounds raises :meth:`Model.check_value`'s ParameterError
-        before the later stages run.
+    def stability_codes(self, model: Model, values: dict[str, np.ndarray], shape: tuple[int, ...]):
+        """:meth:`is_stable`'s two-DOF stages on resolved ``values``, which
+        may come from ``resolve(..., check=False)``: tier 1 checks them
+        (:func:`quartic.hurwitz_class_checked`), and a value out of bounds
+        raises :meth:`Model.check_value`'s ParameterError before the later
+        stages run.
 
         Stages: tier 1 alone everywhere (one fused loop); tier 1b (with an
         estimated condition number) where tier 1 left the point open (~3% of
@@ -204,10 +202,9 @@ class Options:
             after tier 1 and after tier 1b.
         """
         with float64():
-            tier1 = quartic.hurwitz_class_checked if checked else quartic.hurwitz_class
-            code = np.array(batching.evaluate(tier1, (model,), values, shape,
+            code = np.array(batching.evaluate(quartic.hurwitz_class_checked, (model,), values, shape,
                                               self.stability_chunk_size, spread=True)).reshape(-1)
-            if checked and (code == quartic.CLASS_INVALID).any():
+            if (code == quartic.CLASS_INVALID).any():
                 for name, value in values.items():
                     model.check_value(name, value)  # raises, with the bad value in the message
                 raise AssertionError("the in-kernel bounds check and Model.check_value disagree")

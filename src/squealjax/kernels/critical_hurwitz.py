@@ -25,7 +25,8 @@ in ``Omega`` and most of its other parameters), the quartic shifted by one
 constant ``s`` per point has Laurent coefficients, computed once per point
 (:mod:`squealjax.kernels.quartic_laurent`), and a scan value costs a dot
 product with its powers per coefficient instead of rebuilding the model
-(~75 operations instead of ~260; 2.6x faster scan, measured). The
+(~80 operations instead of ~260: 305 instead of 975 ns a point for the
+128-value scan on one core, measured). The
 refinement below always evaluates the model itself. See
 :func:`_laurent_classifier` for what the constant shift changes.
 
@@ -196,13 +197,14 @@ def _laurent_classifier(model, over, params, scan):
 
     def base_at(x):
         M, D, K = lq.entries_at(x)
-        return quartic._tolerances(M, D, K, lq.at(x)[0][0])[0]
+        return quartic._tolerances(M, D, K, lq.coefficients_at(x)[0])[0]
 
     s = jnp.maximum(base_at(lo), base_at(hi))
     shifted = lq.shifted(s)
     rounding = lq.rounding()
-    table = {k: jnp.asarray(v) for k, v in quartic_laurent.powers_table(lq.powers, values).items()}
-    abs_table = {k: jnp.abs(v) for k, v in table.items()}
+    powers = quartic_laurent.powers_table(lq.powers, values)
+    table = {k: jnp.asarray(v) for k, v in powers.items()}
+    abs_table = {k: jnp.asarray(np.abs(v)) for k, v in powers.items()}
 
     def classify(i):
         xs = {k: v[i] for k, v in table.items()}
@@ -262,9 +264,6 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         def classify(i):
             return _classify(model, over, params, scan[i])
 
-    def value_at(x):
-        return _value(model, over, params, x)
-
     def scan_step(i, state):
         stable, unstable = classify(i)
         first1 = state & ((1 << bits) - 1)
@@ -295,8 +294,8 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     j = jnp.clip(first, 1, size - 1)
     a, b = scan[j - 1], scan[j]
     half_width = 0.5 * rtol * (a if log_spacing else jnp.abs(b))
-    fa, _ = value_at(a)
-    fb, _ = value_at(b)
+    fa, _ = _value(model, over, params, a)
+    fb, _ = _value(model, over, params, b)
     ordered = (fa <= 0) & (fb > 0)
     steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
     kappa1 = 0.2 / (b - a)
@@ -316,7 +315,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
         x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
         x = jnp.clip(x, a, b)
-        fx, noise = value_at(x)
+        fx, noise = _value(model, over, params, x)
         # within rounding noise of the root (~1e-11 relative for von Wagner's
         # model): no sign below this is meaningful, so the search ends at x
         up = (fx > 0) | noise

@@ -404,14 +404,25 @@ def _hurwitz_decided_by_sums(c, shifted_sums, rounding):
     ``(3 rounding + HURWITZ_ROUNDING) eps T_S``, ``T_S = S3 S2 S1 + S4 S1^2 +
     S3^2 S0`` (the same bound where no coefficient cancels, ``S_i = |c_i|``,
     as for von Wagner's model)."""
-    c4, c3, c2, c1, c0 = c
+    c4, c3, c2, c1, c0 = c = _positive_leading(c)
     s4, s3, s2, s1, s0 = shifted_sums
-    sg = jnp.where(c4 < 0, -1.0, 1.0)
-    c4, c3, c2, c1, c0 = (sg * x for x in (c4, c3, c2, c1, c0))
     h3 = c3 * c2 * c1 - c4 * c1 * c1 - c3 * c3 * c0
     bh = (BAND_FACTOR * (3.0 * rounding + HURWITZ_ROUNDING) * _EPS) * (s3 * s2 * s1 + s4 * s1 * s1 + s3 * s3 * s0)
-    band = BAND_FACTOR * rounding * _EPS
-    b0, b1, b3 = band * s0, band * s1, band * s3
+    return _decide(c, tuple(rounding * _EPS * x for x in shifted_sums), h3, bh)
+
+
+def _positive_leading(c):
+    """``c`` times the sign of ``c4`` (the Lienard-Chipart test wants ``c4 > 0``)."""
+    sg = jnp.where(c[0] < 0, -1.0, 1.0)
+    return tuple(sg * x for x in c)
+
+
+def _decide(c, e, h3, bh):
+    """``(certainly_stable, certainly_unstable)``: ``c0, c1, c3`` and ``H3``
+    against ``BAND_FACTOR`` times their rounding bounds ``e_i`` and ``bh``."""
+    _, c3, _, c1, c0 = c
+    _, e3, _, e1, e0 = e
+    b0, b1, b3 = BAND_FACTOR * e0, BAND_FACTOR * e1, BAND_FACTOR * e3
     pos = (c0 > b0) & (c1 > b1) & (c3 > b3)
     neg = (c0 < -b0) | (c1 < -b1) | (c3 < -b3)
     return pos & (h3 > bh), neg | (pos & (h3 < -bh))
@@ -421,10 +432,8 @@ def _hurwitz_of_shifted(c, shifted_sums, rounding=COEFFICIENT_ROUNDING, one_divi
     """:func:`_shifted_hurwitz` from the shifted coefficients ``c = (c4, ..., c0)``
     and bounds of their abs-sums, each ``c_i`` computed with absolute error at
     most ``rounding * eps`` times its abs-sum."""
-    c4, c3, c2, c1, c0 = c
-    e4, e3, e2, e1, e0 = (rounding * _EPS * x for x in shifted_sums)
-    sg = jnp.where(c4 < 0, -1.0, 1.0)
-    c4, c3, c2, c1, c0 = (sg * x for x in (c4, c3, c2, c1, c0))
+    c4, c3, c2, c1, c0 = c = _positive_leading(c)
+    e4, e3, e2, e1, e0 = e = tuple(rounding * _EPS * x for x in shifted_sums)
     t1 = c3 * c2 * c1
     t2 = c4 * c1 * c1
     t3 = c3 * c3 * c0
@@ -438,12 +447,7 @@ def _hurwitz_of_shifted(c, shifted_sums, rounding=COEFFICIENT_ROUNDING, one_divi
         + c3 * c3 * e0
         + HURWITZ_ROUNDING * _EPS * T
     )
-    bh = BAND_FACTOR * err
-    b0, b1, b3 = BAND_FACTOR * e0, BAND_FACTOR * e1, BAND_FACTOR * e3
-    pos = (c0 > b0) & (c1 > b1) & (c3 > b3)
-    neg = (c0 < -b0) | (c1 < -b1) | (c3 < -b3)
-    stable = pos & (h3 > bh)
-    unstable = neg | (pos & (h3 < -bh))
+    stable, unstable = _decide(c, e, h3, BAND_FACTOR * err)
 
     def rel(x, bound):  # c_i / S_i from c_i / e_i
         return jnp.where(bound > 0, x / jnp.where(bound > 0, bound, 1.0), jnp.sign(x)) * (rounding * _EPS)

@@ -102,13 +102,10 @@ class LaurentQuartic:
         xp = xp if xp is not None else power_values(x, self.all_powers)
         return tuple(tuple(_evaluate(e.terms, xp) for e in X) for X in self.entries)
 
-    def at(self, x, xp=None):
-        """``((a4, ..., a0), (S4, ..., S0))`` at ``x`` (``x > 0`` where a
-        negative power appears): the coefficients and bounds of their abs-sums."""
-        xp = xp if xp is not None else power_values(x, self.all_powers)
-        ax = {k: abs(v) for k, v in xp.items()}
-        return (tuple(_evaluate({k: v for k, (v, _) in c.items()}, xp) for c in self.coefficients),
-                tuple(_evaluate({k: b for k, (_, b) in c.items()}, ax) for c in self.coefficients))
+    def coefficients_at(self, x):
+        """``(a4, ..., a0)`` at ``x`` (``x > 0`` where a negative power appears)."""
+        xp = power_values(x, self.powers)
+        return tuple(_evaluate({k: v for k, (v, _) in c.items()}, xp) for c in self.coefficients)
 
     def shifted(self, s):
         """``(c4, ..., c0)`` of the quartic shifted by ``s > 0``, each
