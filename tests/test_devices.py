@@ -14,6 +14,7 @@ import jax
 import numpy as np
 import pytest
 
+import references as R
 import squealjax as sj
 from squealjax import devices
 from squealjax.devices import ENV, compute_devices
@@ -238,31 +239,74 @@ def test_spread_kernels_call_no_lapack(name):
     assert not LAPACK_PRIMITIVES & prims
 
 
-def test_chunks_are_handed_to_jax_aligned_padded_and_recycled():
+def test_chunks_are_handed_to_jax_as_aligned_windows_or_padded_copies():
     # JAX takes a 64-byte aligned host array without copying (it aliases it);
-    # an unaligned one it copies slowly, so batching stacks each chunk's
-    # parameters into an aligned buffer, reused only once its chunk is done
+    # an unaligned one it copies slowly. So a chunk's parameter is a window of
+    # the caller's array starting on a 64-byte boundary at most HEAD - 1 points
+    # before the chunk, or, where none fits, a padded copy in an aligned
+    # buffer that is reused only once its chunk is done
     from squealjax.kernels import batching
 
-    raw = np.arange(1001, dtype=np.float64)
-    shifted = raw[1:] if raw[1:].ctypes.data % batching.ALIGNMENT else raw[2:]  # unaligned
-    strided = raw[::3]  # not contiguous
-    inputs = batching._Inputs([shifted[:300], strided[:300]], 128, 128)
-    buf, n = inputs.fill(0)
-    assert n == 128 and buf.shape == (2, 128) and buf.ctypes.data % batching.ALIGNMENT == 0
-    np.testing.assert_array_equal(buf, [shifted[:128], strided[:128]])
-    last, n = inputs.fill(256)
-    assert n == 44 and last is not buf
-    np.testing.assert_array_equal(last[:, :44], [shifted[256:300], strided[256:300]])
-    assert np.all(last[:, 44:] == last[:, 43:44])  # padding repeats the last valid point
+    head = batching.HEAD
+    raw = np.arange(2001, dtype=np.float64)
+    for shift in range(1, head + 1):  # a view whose first point is not on a boundary
+        if raw[shift:].ctypes.data % batching.ALIGNMENT:
+            break
+    misaligned = raw[shift : shift + 600]
+    strided = raw[::3][:600]  # not contiguous: always copied
+    size = width = 128
+    inputs = batching._Inputs([misaligned, strided], size, width)
+
+    def check(start, n, arrays, offsets):
+        for a, o, src in zip(arrays, offsets, (misaligned, strided)):
+            assert a.shape == (width + head,) and a.ctypes.data % batching.ALIGNMENT == 0
+            assert 0 <= o < head
+            np.testing.assert_array_equal(a[o : o + n], src[start : start + n])
+
+    # first chunk: the misaligned array's first boundary is after its first point, so it is copied
+    arrays, offsets, n, buf = inputs.fill(0)
+    assert n == size and buf is not None and buf.shape == (2, width + head)
+    check(0, n, arrays, offsets)
+    assert not np.shares_memory(arrays[0], misaligned) and tuple(offsets) == (0, 0)
+    # a middle chunk: a window of the caller's own memory at a nonzero offset, the strided one copied
+    arrays, offsets, n, mid = inputs.fill(256)
+    check(256, n, arrays, offsets)
+    assert np.shares_memory(arrays[0], misaligned) and offsets[0] > 0
+    assert not np.shares_memory(arrays[1], strided) and offsets[1] == 0
+    # the last chunk: no room for a window, so both are padded copies
+    arrays, offsets, n, last = inputs.fill(512)
+    assert n == 88 and last is not buf and last is not mid
+    check(512, n, arrays, offsets)
+    assert np.all(arrays[0][n:] == misaligned[-1]) and np.all(arrays[1][n:] == strided[-1])  # padding
     inputs.release(buf)
-    again, _ = inputs.fill(128)
+    inputs.release(None)  # an all-window chunk has no buffer
+    again = inputs.fill(128)[3]
     assert again is buf
-    np.testing.assert_array_equal(again, [shifted[128:256], strided[128:256]])
     with jax.enable_x64(True):
         on_device = jax.device_put(again, jax.devices()[0])
     again[0, 0] = -1.0
     assert float(on_device[0, 0]) == -1.0  # aliased, not copied: why a buffer waits for its chunk
+
+
+def test_windows_and_copies_give_the_same_results():
+    # the same points handed over as windows at every offset, as copies, and
+    # in one chunk: bit for bit the same classification and eigenvalues
+    from squealjax.kernels import batching
+
+    rng = np.random.default_rng(3)
+    p = R.random_params("vonwagner", rng, 5000)
+    whole = sj.Options(stability_chunk_size=8192, chunk_size=8192)
+    chunked = sj.Options(stability_chunk_size=256, chunk_size=256)
+    stable, lam = whole.is_stable("vonwagner", **p), whole.eigenvalues("vonwagner", **p)
+    for shift in range(batching.HEAD):  # each array starting at another offset from a boundary
+        q = {}
+        for i, (k, v) in enumerate(p.items()):
+            raw = np.empty(v.size + 2 * batching.HEAD)
+            base = (-raw.ctypes.data % batching.ALIGNMENT) // 8
+            q[k] = raw[base + (shift + i) % batching.HEAD :][: v.size]
+            q[k][:] = v
+        np.testing.assert_array_equal(chunked.is_stable("vonwagner", **q), stable)
+        np.testing.assert_array_equal(chunked.eigenvalues("vonwagner", **q), lam)
 
 
 def test_scalar_parameters_over_many_points_fill_every_point():

@@ -38,13 +38,21 @@ REFERENCE_MIN_CHUNK = 4
 
 
 @functools.lru_cache(maxsize=256)
-def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None) -> Callable:
+def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None, device=None) -> Callable:
     """``jit(vmap(point_fn(*static, params)))`` with varying params batched
     along axis 0 and fixed params broadcast. ``static`` must be hashable.
 
-    With ``names``, the varying params come as the rows of one float64 array
-    ``(len(names), n)`` instead of a dict (what :func:`evaluate` hands over:
-    one host buffer a chunk, not one per parameter)."""
+    With ``names``, the function is ``fn(arrays, offsets, fixed)``, what
+    :func:`evaluate` hands over: the varying params as a tuple of float64
+    arrays in the order of ``names``, each of length ``width + HEAD``, whose
+    points are ``arrays[i][offsets[i] : offsets[i] + width]`` (``offsets``
+    int32 ``(len(names),)``, each in ``[0, HEAD]``). The slack lets a chunk
+    be a 64-byte aligned window of the caller's own array, which JAX takes
+    without copying (see :class:`_Inputs`); the slicing fuses into the
+    kernel's loop. ``device``: the jit is pinned to it (its numpy
+    arguments then go straight there, in JAX's C++ dispatch: ~20 us for a
+    chunk of six parameters, against ~140 us for ``device_put`` of them).
+    """
 
     def per_point(varying, fixed):
         return point_fn(*static, {**fixed, **varying})
@@ -52,10 +60,16 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None) 
     if names is None:
         return jax.jit(jax.vmap(per_point, in_axes=(0, None)))
 
-    def per_column(column, fixed):
-        return per_point({name: column[i] for i, name in enumerate(names)}, fixed)
+    def run(arrays, offsets, fixed):
+        width = arrays[0].shape[0] - HEAD
+        columns = {name: jax.lax.dynamic_slice(a, (offsets[i],), (width,))
+                   for i, (name, a) in enumerate(zip(names, arrays))}
+        return jax.vmap(per_point, in_axes=(0, None))(columns, fixed)
 
-    return jax.jit(jax.vmap(per_column, in_axes=(1, None)))
+    if device is None:
+        return jax.jit(run)
+    pinned = jax.sharding.SingleDeviceSharding(device)
+    return jax.jit(run, in_shardings=pinned, out_shardings=pinned)
 
 
 #: Compiled chunk lengths are multiples of this (AVX-512's doubles per
@@ -83,11 +97,15 @@ def padded_size(n: int, chunk_size: int) -> int:
     return min(size, chunk_size) if n > 0 else 1
 
 
-#: Host buffers JAX can take without its slow copy: on the CPU an aligned
-#: numpy array is taken over almost for free (it is aliased, not copied: 36 us
-#: for one array, any size), an unaligned one is copied at ~3.5 GB/s (512 KB:
-#: 230-630 us), longer than the stability kernel needs for those points.
+#: Host buffers JAX can take without its slow copy: on the CPU a 64-byte
+#: aligned numpy array is taken over almost for free (it is aliased, not
+#: copied), an unaligned one is copied at ~3.5 GB/s (512 KB: 230-630 us),
+#: longer than the stability kernel needs for those points.
 ALIGNMENT = 64
+#: Slack elements at the end of each chunk's parameter array: an aligned
+#: window starts up to ``HEAD - 1`` points before the chunk's first point
+#: (float64: ALIGNMENT / 8 elements per alignment period).
+HEAD = ALIGNMENT // 8
 
 
 def _aligned_empty(shape: tuple[int, ...], dtype=np.float64) -> np.ndarray:
@@ -99,47 +117,66 @@ def _aligned_empty(shape: tuple[int, ...], dtype=np.float64) -> np.ndarray:
 
 
 class _Inputs:
-    """The chunks' varying parameters, stacked into aligned host buffers
-    ``(k, size)`` (float64), which are recycled once their chunk's results
-    are in.
+    """The chunks' varying parameters, as JAX takes them fastest.
 
-    One array a chunk is one handover to JAX (36 us; six separate
-    parameters took ~380 us), and an aligned one is aliased, not copied, so
-    a buffer is reused only after its chunk has finished. A reused buffer
-    also skips the page faults of fresh memory. The last chunk is padded by
-    repeating its final valid point (valid parameters, so no NaN or
-    out-of-range value is ever traced)."""
+    A chunk's parameter is, where it can be, a window of the caller's array
+    that starts at a 64-byte boundary up to ``HEAD - 1`` points before the
+    chunk (its offset says where the chunk starts in it): JAX aliases such
+    an array instead of copying it, so the points are never copied on the
+    calling thread (stacking six parameters of 2^20 points cost ~7 ms there,
+    against ~2 ms for handing the windows over). Where no such window fits
+    (the first points of a misaligned array, the last chunk, a strided
+    array), the parameter is copied into a row of an aligned buffer at
+    offset 0, the chunk padded by repeating its final valid point (valid
+    parameters, so no NaN or out-of-range value is ever traced). A buffer
+    is aliased too, so it is reused only after its chunk has finished."""
 
     def __init__(self, arrays: list[np.ndarray], size: int, width: int):
         self.arrays, self.size, self.width, self.free = arrays, size, width, []
+        # the index of each array's first point on an ALIGNMENT boundary
+        # (None: no window ever, e.g. a strided array)
+        self.first_aligned = [
+            ((-a.ctypes.data) % ALIGNMENT) // a.itemsize
+            if a.flags.c_contiguous and a.dtype == np.float64 and a.ctypes.data % a.itemsize == 0 else None
+            for a in arrays
+        ]
 
-    def fill(self, start: int) -> tuple[np.ndarray, int]:
-        """``(buffer, n)``: the points ``start : start + n`` (``n <= size``),
-        padded to ``width`` columns."""
-        buf = self.free.pop() if self.free else _aligned_empty((len(self.arrays), self.width))
-        n = 0
-        for row, v in zip(buf, self.arrays):
-            part = v[start : start + self.size]
-            n = part.shape[0]
+    def fill(self, start: int):
+        """``(arrays, offsets, n, buffer)``: the points ``start : start + n``
+        (``n <= size``) as :func:`compiled` takes them, and the copy buffer
+        they use (None: all windows) for :meth:`release`."""
+        parts, offsets, buf, n = [], np.zeros(len(self.arrays), np.int32), None, 0
+        for i, (v, first) in enumerate(zip(self.arrays, self.first_aligned)):
+            n = min(self.size, v.shape[0] - start)
+            if first is not None:
+                offset = (start - first) % HEAD
+                begin = start - offset
+                if begin >= 0 and begin + self.width + HEAD <= v.shape[0]:
+                    parts.append(v[begin : begin + self.width + HEAD])
+                    offsets[i] = offset
+                    continue
+            if buf is None:
+                buf = self.free.pop() if self.free else _aligned_empty((len(self.arrays), self.width + HEAD))
+            row, part = buf[i], v[start : start + n]
             row[:n] = part
             row[n:] = part[-1]
-        return buf, n
+            parts.append(row)
+        return tuple(parts), offsets, n, buf
 
-    def release(self, buf: np.ndarray) -> None:
-        self.free.append(buf)
+    def release(self, buf: np.ndarray | None) -> None:
+        if buf is not None:
+            self.free.append(buf)
 
 
-def dispatch_chunk(fn: Callable, batch: np.ndarray, n: int, fixed: dict, device=None):
-    """Start compiled ``fn`` (:func:`compiled` with ``names``) on the stacked
-    chunk ``batch`` (``(k, size)``, from :class:`_Inputs`, its first ``n``
-    points valid) on ``device`` (None: the default one); ``fixed``: the
-    scalar parameters (a dict, on ``device``). Returns ``(n, outputs)`` with
-    the outputs still computing (JAX dispatches asynchronously):
+def dispatch_chunk(fn: Callable, batch: tuple, n: int, fixed: dict, device=None):
+    """Start compiled ``fn`` (:func:`compiled` with ``names``, pinned to
+    ``device`` unless that is None) on ``batch`` = ``(arrays, offsets)``
+    (from :meth:`_Inputs.fill`, its first ``n`` points valid); ``fixed``:
+    the scalar parameters (a dict, on ``device``). Returns ``(n, outputs)``
+    with the outputs still computing (JAX dispatches asynchronously):
     :func:`collect` waits for them."""
     with float64():
-        if device is not None:
-            batch = jax.device_put(batch, device)
-        return n, fn(batch, fixed)
+        return n, fn(*batch, fixed)
 
 
 def collect(pending) -> object:
@@ -215,10 +252,11 @@ def evaluate(
         name = next(iter(fixed))
         varying_full = {name: np.broadcast_to(fixed.pop(name), (total,))}
     names = tuple(varying_full)
-    fn = compiled(point_fn, *static, names=names)
     if total == 0:  # no points (an empty axis): empty outputs of the kernel's per-point shapes
+        fn = compiled(point_fn, *static, names=names)
         with float64():
-            spec = jax.eval_shape(fn, jax.ShapeDtypeStruct((len(names), 1), np.float64), fixed)
+            column = jax.ShapeDtypeStruct((1 + HEAD,), np.float64)
+            spec = jax.eval_shape(fn, (column,) * len(names), np.zeros(len(names), np.int32), fixed)
         return jax.tree_util.tree_map(lambda s: np.empty(shape + s.shape[1:], s.dtype), spec)
     size = max(padded_size(total, chunk_size), min(min_chunk, chunk_size))  # points a chunk
     if spread and total <= size and total >= SPLIT_MIN:
@@ -244,6 +282,7 @@ def evaluate(
     window = IN_FLIGHT_PER_DEVICE * len(devices) if spread else 1
     with float64():  # the scalars, placed once per device (not once per chunk: 30 us each)
         fixed_on = {d: jax.device_put(fixed, d) if d is not None else fixed for d in devices}
+    fns = {d: compiled(point_fn, *static, names=names, device=d) for d in devices}
     inputs, results, in_flight = _Inputs([varying_full[k] for k in names], size, width), _Results(total), collections.deque()
 
     def finish():
@@ -253,8 +292,8 @@ def evaluate(
 
     for i, start in enumerate(starts):
         device = devices[i % len(devices)]
-        buf, n = inputs.fill(start)
-        in_flight.append((start, buf, dispatch_chunk(fn, buf, n, fixed_on[device], device)))
+        arrays, offsets, n, buf = inputs.fill(start)
+        in_flight.append((start, buf, dispatch_chunk(fns[device], (arrays, offsets), n, fixed_on[device], device)))
         if len(in_flight) >= window:
             finish()
     while in_flight:
