@@ -148,6 +148,21 @@ def test_bench_command_writes_every_row(tmp_path):
     assert any(r["row"].startswith("sweep end-to-end") for r in data["rows"])
 
 
+
+def test_bench_worker_measures_the_api_and_the_kernels_alone():
+    # the cores experiment's worker (here in this process, unpinned): the public
+    # calls, and in the one-core configuration the compiled kernels alone, whose
+    # rates times the cores are the ceiling the closing table compares with
+    from squealjax import benchmark
+
+    out = benchmark.worker("one-core", 2048, 256, reps=1)
+    for call in ("is_stable", "eigenvalues", "critical"):
+        assert out[call]["points_per_s"] > 0
+    assert set(out["kernels_alone"]) == set(benchmark.KERNELS_ALONE)
+    assert all(rate > 0 for rate in out["kernels_alone"].values())
+    alone = benchmark.kernel_alone("critical", benchmark.make_points(300, omega=False), 1)
+    assert alone["points"] == alone["chunk"] == 300 and alone["points_per_s"] > 0
+
 def test_bench_rejects_sizes_below_its_minimum():
     res = invoke("bench", "--points", "10")
     assert res.exit_code == 2

@@ -10,8 +10,10 @@ the compile time (first call minus steady state), the process's peak RSS
 after the row, and its accuracy against the LAPACK reference. Then two
 experiments: how the public API scales from one core to all (pinned to one
 core, all cores on one JAX device, one device per core as squealjax sets up
-by default; see :mod:`squealjax.devices`), and JAX's persistent compilation
-cache (cold vs. warm process).
+by default; see :mod:`squealjax.devices`) for is_stable, eigenvalues and
+critical speeds, with the compiled kernels alone timed on the pinned core
+(times the cores: the most these kernels can reach on the machine, the
+*ceiling*), and JAX's persistent compilation cache (cold vs. warm process).
 The table is printed and written to JSON (``--out``).
 """
 
@@ -248,26 +250,10 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
         accuracy={"disagreements": disagree, **tier_share},
         note="public API (checks, chunking, padding): tier-1 class everywhere, tiered indicator on its open points")
     # the compiled tier-1 classification alone, on device arrays, chunk by chunk
-    mdl = sj.model("vonwagner")
-    values, shape = mdl.resolve(points)
-    fn = batching.compiled(quartic.hurwitz_class, mdl)
-    chunk = min(batching.CLASSIFICATION_CHUNK_SIZE, n)
-    varying = {k: v for k, v in values.items() if v.ndim}
-    fixed = {k: v for k, v in values.items() if not v.ndim}
-    devices = jax.local_devices()
-    with jax.enable_x64(True):
-        # already on the devices they run on, dealt out in turn as batching.evaluate does
-        pieces = [(jax.device_put({k: v[s : s + chunk] for k, v in varying.items()}, devices[i % len(devices)]),
-                   jax.device_put(fixed, devices[i % len(devices)]))
-                  for i, s in enumerate(range(0, n - chunk + 1, chunk))]
-
-        def kernel():
-            return jax.block_until_ready([fn(p_, f_) for p_, f_ in pieces])
-
-        _, first, best = timed(kernel, reps)
-    row("tier-1 classification kernel alone (device arrays)", "stability", chunk * len(pieces), first, best,
-        accuracy={"open_fraction": tier_share["open_after_tier1"]},
-        note=f"jit(vmap) of quartic.hurwitz_class, chunks of {chunk} over {len(devices)} device(s), "
+    tier1 = kernel_alone("stability", points, reps)
+    row("tier-1 classification kernel alone (device arrays)", "stability", tier1["points"], tier1["first_s"],
+        tier1["best_s"], accuracy={"open_fraction": tier_share["open_after_tier1"]},
+        note=f"jit(vmap) of quartic.hurwitz_class, chunks of {tier1['chunk']} over {tier1['devices']} device(s), "
         "no Python checks or copies; open points not decided")
     row("squealjax is_stable (method='eigenvalues')", "stability", n, rfirst, rbest,
         note="LAPACK geev with eigenvectors (the reference rule); timed once")
@@ -308,6 +294,57 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     return rows
 
 
+#: The per-point kernels behind each public call, as :func:`kernel_alone` runs them.
+KERNELS_ALONE = {
+    "stability": "quartic.hurwitz_class (tier 1)",
+    "eigenvalues": "pair_roots.eigenvalues",
+    "critical": "critical_hurwitz.critical_point_hurwitz (Omega in 1e-2..1e4, rtol 1e-10)",
+}
+
+
+def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
+    """Steady-state time of the compiled per-point kernel of ``kind`` (see
+    :data:`KERNELS_ALONE`) on ``points``, already on the devices in the
+    public API's chunks and dealt out over this process's devices in turn as
+    :func:`squealjax.kernels.batching.evaluate` does, without its checks,
+    copies and later passes (whole chunks only). Returns ``points``, ``chunk``,
+    ``devices``, ``first_s``, ``best_s`` and ``points_per_s``."""
+    import jax
+
+    import squealjax as sj
+    from squealjax.kernels import batching, critical_hurwitz, pair_roots, quartic
+
+    mdl = sj.model("vonwagner")
+    if kind == "critical":
+        search = sj.Options().search
+        scan = tuple(float(x) for x in search.scan(1e-2, 1e4))
+        fn = batching.compiled(critical_hurwitz.critical_point_hurwitz, mdl, "Omega", scan,
+                               search.is_log(1e-2, 1e4), search.rtol)
+        values, _ = mdl.resolve({k: v for k, v in points.items() if k != "Omega"}, exclude=("Omega",))
+        chunk = batching.DEFAULT_CHUNK_SIZE
+    else:
+        fn = batching.compiled(quartic.hurwitz_class if kind == "stability" else pair_roots.eigenvalues, mdl)
+        values, _ = mdl.resolve(points)
+        chunk = batching.CLASSIFICATION_CHUNK_SIZE if kind == "stability" else batching.DEFAULT_CHUNK_SIZE
+    n = next(v.size for v in values.values() if v.ndim)
+    chunk = min(chunk, n)
+    varying = {k: v for k, v in values.items() if v.ndim}
+    fixed = {k: v for k, v in values.items() if not v.ndim}
+    devices = jax.local_devices()
+    with jax.enable_x64(True):
+        pieces = [(jax.device_put({k: v[s : s + chunk] for k, v in varying.items()}, devices[i % len(devices)]),
+                   jax.device_put(fixed, devices[i % len(devices)]))
+                  for i, s in enumerate(range(0, n - chunk + 1, chunk))]
+
+        def kernel():
+            return jax.block_until_ready([fn(p_, f_) for p_, f_ in pieces])
+
+        _, first, best = timed(kernel, reps)
+    count = chunk * len(pieces)
+    return {"points": count, "chunk": chunk, "devices": len(devices), "first_s": first, "best_s": best,
+            "points_per_s": count / best}
+
+
 def add_ratios(rows: list[dict]) -> None:
     by = {r["row"]: r for r in rows}
     np_eig = by["numpy.linalg.eigvals (stacked 4x4)"]["points_per_s"]
@@ -345,10 +382,14 @@ def worker(config: str, n: int, n_crit: int, reps: int = 3) -> dict:
     cpoints = make_points(n_crit, seed=2, omega=False)
     for label, call, count in (
         ("is_stable", lambda: sj.is_stable("vonwagner", **points), n),
+        ("eigenvalues", lambda: sj.eigenvalues("vonwagner", **points), n),
         ("critical", lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), n_crit),
     ):
         _, first, best = timed(call, reps)
         out[label] = {"points_per_s": count / best, "compile_s": max(first - best, 0.0)}
+    if config == "one-core":  # the kernels alone on one core: times the cores, this machine's ceiling for them
+        out["kernels_alone"] = {kind: kernel_alone(kind, points if kind != "critical" else cpoints, reps)["points_per_s"]
+                                for kind in KERNELS_ALONE}
     return out
 
 
@@ -495,9 +536,17 @@ def print_table(result: dict) -> None:
                 print(f"  {r['config']:18s} failed: {r['error']}")
             else:
                 print(f"  {r['config']:18s} devices={r['devices']}  is_stable {r['is_stable']['points_per_s']:.3g}"
+                      f"  eigenvalues {r['eigenvalues']['points_per_s']:.3g}"
                       f"  critical {r['critical']['points_per_s']:.3g}")
         for label, ratio in (result.get("cores_ratio") or {}).items():
             print(f"  all cores / one core, {label}: {ratio:.2f}x")
+    if result.get("ceiling"):
+        print(f"\nceiling here: {result['ceiling']['cores']} cores x the kernel alone on one pinned core "
+              "(no API overhead, perfect scaling):")
+        for kind, rate in result["ceiling"].items():
+            if kind == "cores":
+                continue
+            print(f"  {kind:12s} {rate:10.3g} points/s  ({KERNELS_ALONE[kind]})")
     if result.get("cache_experiment"):
         print("\npersistent compilation cache (first call: compile + run, fresh process each):")
         for label, r in result["cache_experiment"].items():
@@ -551,8 +600,14 @@ def main(argv=None, default_out: str = "bench.json") -> int:
         if "one-core" in ok:
             result["cores_ratio"] = {
                 f"{kernel} ({cfg})": ok[cfg][kernel]["points_per_s"] / ok["one-core"][kernel]["points_per_s"]
-                for cfg in ("one-device", "device-per-core") if cfg in ok for kernel in ("is_stable", "critical")
+                for cfg in ("one-device", "device-per-core") if cfg in ok
+                for kernel in ("is_stable", "eigenvalues", "critical")
             }
+            # what these kernels could reach here: cores x one pinned core, kernel alone, no overhead
+            from squealjax.devices import usable_cores
+
+            result["ceiling"] = {"cores": usable_cores(),
+                                 **{kind: usable_cores() * rate for kind, rate in ok["one-core"]["kernels_alone"].items()}}
         print("  compilation-cache experiment ...", flush=True)
         result["cache_experiment"] = run_cache_experiment()
     print_table(result)
