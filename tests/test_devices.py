@@ -57,9 +57,9 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def _run(env_value, tmp_path, name, extra=()):
+def _run(env_value, tmp_path, name, extra=(), env_extra=None):
     out = tmp_path / f"{name}.npz"
-    env = {**os.environ, ENV: env_value}
+    env = {**os.environ, ENV: env_value, **(env_extra or {})}
     # a timeout, so that a deadlock (see batching.evaluate's ``spread``) fails instead of hanging
     proc = subprocess.run([*extra, sys.executable, "-c", SCRIPT, str(out)], env=env, capture_output=True,
                           text=True, check=False, timeout=600)
@@ -81,6 +81,12 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
     assert two["devices"]["eigenvalue_indicator"] == {0}
     for key in ("value", "status", "changes", "lam", "stable"):
         np.testing.assert_array_equal(one[key], two[key], err_msg=key)  # bit for bit: same code, same CPU
+    if devices._has_avx512():
+        # LLVM's own vector width (256 bits) instead of squealjax's 512: how many
+        # points one instruction holds changes no point's arithmetic
+        narrow = _run("2", tmp_path, "narrow", env_extra={"XLA_FLAGS": f"{devices.VECTOR_WIDTH_FLAG}=256"})
+        for key in ("value", "status", "changes", "lam", "stable"):
+            np.testing.assert_array_equal(narrow[key], two[key], err_msg=key)
     assert np.isfinite(one["value"]).sum() > 100  # the comparison covers real crossings
 
 
@@ -132,6 +138,19 @@ def test_pinned_to_one_core_gives_one_device(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == 1
 
+
+
+def test_wide_vectors_are_asked_for_unless_the_caller_chose():
+    code = "import os, squealjax; print(os.environ.get('XLA_FLAGS', ''))"
+    clean = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    for env, expected in (
+        (clean, f"{devices.VECTOR_WIDTH_FLAG}={devices.WIDE_VECTOR_BITS}" if devices._has_avx512() else ""),
+        ({**clean, "XLA_FLAGS": f"{devices.VECTOR_WIDTH_FLAG}=256"}, f"{devices.VECTOR_WIDTH_FLAG}=256"),
+    ):
+        proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False,
+                              timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert proc.stdout.strip() == expected
 
 def test_callers_choice_is_kept():
     code = ("import jax; jax.config.update('jax_num_cpu_devices', 3); import squealjax; "

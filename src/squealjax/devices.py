@@ -18,6 +18,12 @@ The choice is the caller's where they made one: ``SQUEALJAX_CPU_DEVICES=n``
 squealjax is imported. JAX reads the setting when its backends start, so it
 cannot change once any JAX computation has run in the process: squealjax
 then uses whatever devices exist.
+
+Vector width. On AVX-512 CPUs importing squealjax also asks XLA's CPU
+compiler for 512-bit vectors (:func:`prefer_wide_vectors`; LLVM's default
+there is 256): the kernels compute 1.05-1.3x faster, with the same results
+bit for bit. ``XLA_FLAGS=--xla_cpu_prefer_vector_width=256`` keeps the
+default.
 """
 
 from __future__ import annotations
@@ -35,7 +41,10 @@ ENV = "SQUEALJAX_CPU_DEVICES"
 #: dispatched (more measured no faster and holds more memory).
 IN_FLIGHT_PER_DEVICE = 2
 
-__all__ = ["ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "compute_devices", "configure", "usable_cores"]
+__all__ = [
+    "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "VECTOR_WIDTH_FLAG", "WIDE_VECTOR_BITS", "compute_devices",
+    "configure", "prefer_wide_vectors", "usable_cores",
+]
 
 
 #: Default device count at most: each device compiles every kernel it runs
@@ -106,6 +115,44 @@ def configure() -> int | None:
     except AttributeError:  # a JAX without the option: one device
         return None
     return n
+
+
+#: The XLA flag that sets the vector width XLA's CPU compiler prefers, in bits.
+VECTOR_WIDTH_FLAG = "--xla_cpu_prefer_vector_width"
+#: What :func:`prefer_wide_vectors` asks for on AVX-512 CPUs. LLVM's default
+#: for these CPUs is 256 bits (four doubles, to spare the clock that 512-bit
+#: instructions may cost), and the kernels here are long arithmetic loops
+#: that gain from eight: measured on one pinned core of the project's 2-core
+#: Xeon, tier-1 classification 7.7e7 -> 1.0e8 points/s, critical speeds
+#: 497 -> 391 ns a point, eigenvalues 8.7e6 -> 9.2e6 points/s, every result
+#: bit for bit the same (each point's arithmetic does not depend on how many
+#: points one instruction holds; ``tests/test_devices.py`` checks it).
+WIDE_VECTOR_BITS = 512
+
+
+def _has_avx512() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return " avx512f" in line
+    except OSError:
+        pass
+    return False
+
+
+def prefer_wide_vectors() -> bool:
+    """Ask XLA's CPU compiler for 512-bit vectors on AVX-512 CPUs (see
+    :data:`WIDE_VECTOR_BITS`), unless the caller's ``XLA_FLAGS`` already
+    set a width (``XLA_FLAGS=--xla_cpu_prefer_vector_width=256`` keeps
+    LLVM's default). XLA reads ``XLA_FLAGS`` when its backends start, so
+    this takes effect only where no JAX computation has run yet in the
+    process. Returns whether the flag was added."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if VECTOR_WIDTH_FLAG in flags or not _has_avx512():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {VECTOR_WIDTH_FLAG}={WIDE_VECTOR_BITS}".strip()
+    return True
 
 
 def compute_devices() -> list:
