@@ -81,7 +81,7 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
     assert two["devices"]["eigenvalue_indicator"] == {0}
     for key in ("value", "status", "changes", "lam", "stable"):
         np.testing.assert_array_equal(one[key], two[key], err_msg=key)  # bit for bit: same code, same CPU
-    if devices._has_avx512():
+    if devices._has_avx512() and devices._jaxlib_version() >= devices.VECTOR_WIDTH_SINCE:
         # LLVM's own vector width (256 bits) instead of squealjax's 512: how many
         # points one instruction holds changes no point's arithmetic
         narrow = _run("2", tmp_path, "narrow", env_extra={"XLA_FLAGS": f"{devices.VECTOR_WIDTH_FLAG}=256"})
@@ -143,8 +143,9 @@ def test_pinned_to_one_core_gives_one_device(tmp_path):
 def test_wide_vectors_are_asked_for_unless_the_caller_chose():
     code = "import os, squealjax; print(os.environ.get('XLA_FLAGS', ''))"
     clean = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    wide = devices._has_avx512() and devices._jaxlib_version() >= devices.VECTOR_WIDTH_SINCE
     for env, expected in (
-        (clean, f"{devices.VECTOR_WIDTH_FLAG}={devices.WIDE_VECTOR_BITS}" if devices._has_avx512() else ""),
+        (clean, f"{devices.VECTOR_WIDTH_FLAG}={devices.WIDE_VECTOR_BITS}" if wide else ""),
         ({**clean, "XLA_FLAGS": f"{devices.VECTOR_WIDTH_FLAG}=256"}, f"{devices.VECTOR_WIDTH_FLAG}=256"),
     ):
         proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False,

@@ -141,15 +141,31 @@ def _has_avx512() -> bool:
     return False
 
 
+#: The first jaxlib known to have :data:`VECTOR_WIDTH_FLAG` (checked on
+#: 0.10.2). An XLA that does not know a flag in ``XLA_FLAGS`` aborts the
+#: process, so older ones are left alone.
+VECTOR_WIDTH_SINCE = (0, 10)
+
+
+def _jaxlib_version() -> tuple[int, ...]:
+    try:
+        import jaxlib
+
+        return tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+    except (ImportError, AttributeError, ValueError):
+        return (0,)
+
+
 def prefer_wide_vectors() -> bool:
     """Ask XLA's CPU compiler for 512-bit vectors on AVX-512 CPUs (see
     :data:`WIDE_VECTOR_BITS`), unless the caller's ``XLA_FLAGS`` already
     set a width (``XLA_FLAGS=--xla_cpu_prefer_vector_width=256`` keeps
-    LLVM's default). XLA reads ``XLA_FLAGS`` when its backends start, so
-    this takes effect only where no JAX computation has run yet in the
-    process. Returns whether the flag was added."""
+    LLVM's default), and where jaxlib is at least
+    :data:`VECTOR_WIDTH_SINCE`. XLA reads ``XLA_FLAGS`` when its backends
+    start, so this takes effect only where no JAX computation has run yet
+    in the process. Returns whether the flag was added."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if VECTOR_WIDTH_FLAG in flags or not _has_avx512():
+    if VECTOR_WIDTH_FLAG in flags or not _has_avx512() or _jaxlib_version() < VECTOR_WIDTH_SINCE:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {VECTOR_WIDTH_FLAG}={WIDE_VECTOR_BITS}".strip()
     return True
