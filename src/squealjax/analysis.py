@@ -267,7 +267,7 @@ class Options:
             if slow.size:  # slow crossings: the same kernel with more ITP steps
                 v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
                                                   self.chunk_size, at=slow, spread=True,
-                                                  min_chunk=batching.FALLBACK_MIN_CHUNK)
+                                                  min_chunk=batching.SLOW_PASS_MIN_CHUNK)
                 value[slow], status[slow], changes[slow], fallback[slow] = v, st, ch, fb
             redo = np.flatnonzero(fallback != critical_hurwitz.FALLBACK_NONE)
             if redo.size:

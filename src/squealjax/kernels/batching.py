@@ -27,10 +27,15 @@ from squealjax.devices import IN_FLIGHT_PER_DEVICE, compute_devices
 DEFAULT_CHUNK_SIZE = 1 << 14
 #: Default chunk of the stability classification (see ``Options.stability_chunk_size``).
 CLASSIFICATION_CHUNK_SIZE = 1 << 16
-#: ``min_chunk`` of the fast kernels' second passes (points the first pass
-#: left open): running 1024 points where 3 need it costs ~1 ms, compiling
-#: another shape ~2 s.
+#: ``min_chunk`` of ``is_stable``'s tier-1b pass (the points tier 1 left
+#: open): running 1024 points where 3 need it costs ~0.03 ms, compiling
+#: another shape ~0.3 s.
 FALLBACK_MIN_CHUNK = 1 << 10
+#: ``min_chunk`` of the critical search's second pass (the points whose
+#: crossing needs more ITP steps, ~1e-4 of von Wagner's): that kernel costs
+#: ~1 us a point (48 steps), so 1024 points for the usual handful cost ~1 ms,
+#: as much as 4000 points' first pass; 256 keeps few shapes to compile.
+SLOW_PASS_MIN_CHUNK = 256
 #: ``min_chunk`` of the reference (LAPACK) search on the points a fast
 #: kernel hands over, usually one to three per call: ~1.2 ms a point to run,
 #: ~4 s a shape to compile (a sweep compiled it for 1 and for 2 points).

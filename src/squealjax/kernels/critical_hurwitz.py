@@ -42,10 +42,11 @@ is within 1e-9 of the reference's. The root is found by ITP (Oliveira &
 Takahashi 2021, ACM TOMS 47(1) 5: bisection's worst case plus one step,
 superlinear on smooth functions) in ``over`` (final bracket ratio
 ``1 + rtol`` for log scans, width ``rtol`` times the scan bracket's upper
-end for linear ones): von
-Wagner's crossings take at most 8 steps (65536 random points; most end at
-the noise stop below) instead of bisection's ~38; :data:`ITP_STEPS` run for
-every point, and the slower ones get a second pass with more.
+end for linear ones): with a light truncation (:data:`ITP_KAPPA1`) von
+Wagner's crossings take at most 6 steps (all but ~1 of 32768 random points;
+many end at the noise stop below) instead of bisection's ~38;
+:data:`ITP_STEPS` run for every point, and the slower ones get a second
+pass with more.
 The value reported is the unstable end of a bracket of relative width at
 most ``rtol``, or the point where the value is within rounding noise of zero
 (:data:`NOISE_LEVEL`; H3 is a small difference of large terms, so its sign
@@ -101,18 +102,25 @@ NOISE_LEVEL = 4.0
 #: ITP's ``n0`` (extra steps allowed over bisection's count) and ``kappa2``.
 ITP_SLACK = 1
 ITP_POWER = 2.0
+#: ITP's ``kappa1`` times the first bracket's width: the truncation pulls
+#: each regula falsi estimate toward the midpoint by ``kappa1 (b - a)^2``.
+#: Crossings are smooth, so a light pull lets the steps converge like the
+#: secant method's: measured, points of 32768 not converged after 5, 6, 7
+#: steps (von Wagner, rtol 1e-10): 14990, 13388, 2283 with 0.2; 14577, 4954,
+#: 0 with 0.1; 11037, 0, 0 with 0.05 (at most 1 of 32768 after 6 for rtol
+#: 1e-8 to 1e-12 and two seeds; Popp's model 0). Shin's slow crossings
+#: converge slower with a lighter pull (443 instead of 399 after 6-7 steps);
+#: they take the second pass.
+ITP_KAPPA1 = 0.05
 #: Why a point is flagged (the kernel's fourth output, int8): not at all;
 #: for the reference search (rounding band, ill-conditioned crossing, bad
 #: bracket); ITP not converged in the steps given (rerun with more).
 FALLBACK_NONE, FALLBACK_REFERENCE, FALLBACK_STEPS = 0, 1, 2
 #: ITP steps per point in the first pass: vmapped, every point runs all of
-#: them (~16 ns each per point), so the count is what von Wagner's crossings
-#: need: at most 7-8 on 65536 random points (rtol 1e-10 and 1e-12; the
-#: noise stop ends most searches), 41% of them unconverged after 6, 7% after
-#: 7, none after 8 (three seeds, rtol 1e-8 to 1e-12). 8 instead of 10: the
-#: API's critical speeds 3.15e6 -> 3.54e6/s, bit for bit the same; slower
-#: models' crossings take the second pass (Shin's: 5% instead of 2.8%).
-ITP_STEPS = 8
+#: them (~15 ns each per point), so the count is what von Wagner's crossings
+#: need: 6 with :data:`ITP_KAPPA1` = 0.05 (see there; 8 with 0.2). The rare
+#: point not converged by then (and 1.4% of Shin's) takes the second pass.
+ITP_STEPS = 6
 #: Steps of the second pass (:func:`critical_point_hurwitz_long`), which
 #: :meth:`squealjax.Options.critical_result` runs on the points the first
 #: one flags: more than bisection needs for a 128-point scan bracket to
@@ -131,7 +139,7 @@ SCAN_UNROLL = 16
 GENERAL_SCAN_UNROLL = 4
 
 __all__ = [
-    "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
+    "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
     "KAPPA_SLACK", "LONG_ITP_STEPS", "NOISE_LEVEL",
     "critical_point_hurwitz", "critical_point_hurwitz_long",
 ]
@@ -301,7 +309,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     fb, _ = _value(model, over, params, b)
     ordered = (fa <= 0) & (fb > 0)
     steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
-    kappa1 = 0.2 / (b - a)
+    kappa1 = ITP_KAPPA1 / (b - a)
 
     def itp_step(_, st):
         # (a, b) and (fa, fb) travel as complex numbers: two carries that
