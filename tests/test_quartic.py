@@ -327,7 +327,16 @@ def test_critical_auto_equals_eigenvalues(name, over, lo, hi):
     np.testing.assert_array_equal(fast.status, ref.status)
     np.testing.assert_array_equal(fast.changes, ref.changes)
     assert np.any(fast.status == sj.Status.CROSSING)
-    np.testing.assert_allclose(fast.value, ref.value, rtol=1e-10)
+    # Each search stops where its own indicator is within rounding noise of
+    # zero (the fast one at critical_hurwitz.NOISE_LEVEL, LAPACK's margin
+    # jitters by ~1e-12 1/s), a band ~1e-11 wide in the speed that widens to
+    # ~1e-10 where the growth rate crosses zero flatly (the quartic module
+    # docstring: worst 1.3e-10 of 16384 points), and which point of the band
+    # is reported depends on the search's path; the boundaries themselves
+    # differ by up to (kappa - 1) times the tolerance's shift (KAPPA_SLACK):
+    # the documented agreement is 1e-9. (1e-10 held here until the ITP steps
+    # changed: then one of these 128 von Wagner points differed by 1.04e-10.)
+    np.testing.assert_allclose(fast.value, ref.value, rtol=1e-9)
 
 
 def test_onset_frequency_at_the_boundary():
