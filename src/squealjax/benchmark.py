@@ -298,7 +298,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 KERNELS_ALONE = {
     "stability": "quartic.hurwitz_class (tier 1)",
     "eigenvalues": "pair_roots.eigenvalues",
-    "critical": "critical_hurwitz.critical_point_hurwitz (Omega in 1e-2..1e4, rtol 1e-10)",
+    "critical": "critical_hurwitz.critical_point_hurwitz (Omega in 1e-2..1e4, default search: 128 values, rtol 1e-12)",
 }
 
 
