@@ -148,7 +148,6 @@ def test_bench_command_writes_every_row(tmp_path):
     assert any(r["row"].startswith("sweep end-to-end") for r in data["rows"])
 
 
-
 def test_bench_worker_measures_the_api_and_the_kernels_alone():
     # the cores experiment's worker (here in this process, unpinned): the public
     # calls, and in the one-core configuration the compiled kernels alone, whose
@@ -162,6 +161,7 @@ def test_bench_worker_measures_the_api_and_the_kernels_alone():
     assert all(rate > 0 for rate in out["kernels_alone"].values())
     alone = benchmark.kernel_alone("critical", benchmark.make_points(300, omega=False), 1)
     assert alone["points"] == alone["chunk"] == 300 and alone["points_per_s"] > 0
+
 
 def test_bench_rejects_sizes_below_its_minimum():
     res = invoke("bench", "--points", "10")

@@ -84,7 +84,7 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
     if devices._has_avx512() and devices._jaxlib_version() >= devices.VECTOR_WIDTH_SINCE:
         # LLVM's own vector width (256 bits) instead of squealjax's 512: how many
         # points one instruction holds changes no point's arithmetic
-        narrow = _run("2", tmp_path, "narrow", env_extra={"XLA_FLAGS": f"{devices.VECTOR_WIDTH_FLAG}=256"})
+        narrow = _run("2", tmp_path, "narrow", env_extra={"XLA_FLAGS": f"--{devices.VECTOR_WIDTH_OPTION}=256"})
         for key in ("value", "status", "changes", "lam", "stable"):
             np.testing.assert_array_equal(narrow[key], two[key], err_msg=key)
     assert np.isfinite(one["value"]).sum() > 100  # the comparison covers real crossings
@@ -139,19 +139,24 @@ def test_pinned_to_one_core_gives_one_device(tmp_path):
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == 1
 
 
-
 def test_wide_vectors_are_asked_for_unless_the_caller_chose():
-    code = "import os, squealjax; print(os.environ.get('XLA_FLAGS', ''))"
+    # per compilation of squealjax's kernels, never in the environment (which
+    # the user's own JAX code and child processes would inherit)
+    code = ("import json, os, numpy as np, squealjax as sj; from squealjax import devices; "
+            "sj.is_stable('vonwagner', k=np.linspace(1e6, 1e7, 64)); "
+            "print(json.dumps([devices.compiler_options(), os.environ.get('XLA_FLAGS', '')]))")
     clean = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     wide = devices._has_avx512() and devices._jaxlib_version() >= devices.VECTOR_WIDTH_SINCE
+    narrow = f"--{devices.VECTOR_WIDTH_OPTION}=256"
     for env, expected in (
-        (clean, f"{devices.VECTOR_WIDTH_FLAG}={devices.WIDE_VECTOR_BITS}" if wide else ""),
-        ({**clean, "XLA_FLAGS": f"{devices.VECTOR_WIDTH_FLAG}=256"}, f"{devices.VECTOR_WIDTH_FLAG}=256"),
+        (clean, [{devices.VECTOR_WIDTH_OPTION: devices.WIDE_VECTOR_BITS} if wide else {}, ""]),
+        ({**clean, "XLA_FLAGS": narrow}, [{}, narrow]),
     ):
         proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False,
                               timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
-        assert proc.stdout.strip() == expected
+        assert json.loads(proc.stdout.strip().splitlines()[-1]) == expected
+
 
 def test_callers_choice_is_kept():
     code = ("import jax; jax.config.update('jax_num_cpu_devices', 3); import squealjax; "

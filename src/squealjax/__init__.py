@@ -11,7 +11,6 @@ from squealjax import _precision  # noqa: F401  (first: float64 before any array
 from squealjax import devices as _devices
 
 _devices.configure()  # one CPU device per core, before JAX's backends start
-_devices.prefer_wide_vectors()  # 512-bit vectors on AVX-512 CPUs, likewise
 
 __version__ = "0.1.0"
 

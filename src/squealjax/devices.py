@@ -19,11 +19,10 @@ squealjax is imported. JAX reads the setting when its backends start, so it
 cannot change once any JAX computation has run in the process: squealjax
 then uses whatever devices exist.
 
-Vector width. On AVX-512 CPUs importing squealjax also asks XLA's CPU
-compiler for 512-bit vectors (:func:`prefer_wide_vectors`; LLVM's default
-there is 256): the kernels compute 1.05-1.3x faster, with the same results
-bit for bit. ``XLA_FLAGS=--xla_cpu_prefer_vector_width=256`` keeps the
-default.
+Vector width. On AVX-512 CPUs squealjax compiles its kernels for 512-bit
+vectors (:func:`compiler_options`, per compilation; LLVM's default there is
+256): they compute 1.05-1.3x faster, with the same results bit for bit.
+``XLA_FLAGS=--xla_cpu_prefer_vector_width=256`` keeps the default.
 """
 
 from __future__ import annotations
@@ -42,8 +41,8 @@ ENV = "SQUEALJAX_CPU_DEVICES"
 IN_FLIGHT_PER_DEVICE = 2
 
 __all__ = [
-    "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "VECTOR_WIDTH_FLAG", "WIDE_VECTOR_BITS", "compute_devices",
-    "configure", "prefer_wide_vectors", "usable_cores",
+    "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "VECTOR_WIDTH_OPTION", "WIDE_VECTOR_BITS", "compiler_options",
+    "compute_devices", "configure", "usable_cores",
 ]
 
 
@@ -117,9 +116,10 @@ def configure() -> int | None:
     return n
 
 
-#: The XLA flag that sets the vector width XLA's CPU compiler prefers, in bits.
-VECTOR_WIDTH_FLAG = "--xla_cpu_prefer_vector_width"
-#: What :func:`prefer_wide_vectors` asks for on AVX-512 CPUs. LLVM's default
+#: XLA's CPU compiler option for the vector width it prefers, in bits (the
+#: flag ``--xla_cpu_prefer_vector_width`` in ``XLA_FLAGS``).
+VECTOR_WIDTH_OPTION = "xla_cpu_prefer_vector_width"
+#: What :func:`compiler_options` asks for on AVX-512 CPUs. LLVM's default
 #: for these CPUs is 256 bits (four doubles, to spare the clock that 512-bit
 #: instructions may cost), and the kernels here are long arithmetic loops
 #: that gain from eight: measured on one pinned core of the project's 2-core
@@ -128,6 +128,9 @@ VECTOR_WIDTH_FLAG = "--xla_cpu_prefer_vector_width"
 #: bit for bit the same (each point's arithmetic does not depend on how many
 #: points one instruction holds; ``tests/test_devices.py`` checks it).
 WIDE_VECTOR_BITS = 512
+#: The first jaxlib known to take :data:`VECTOR_WIDTH_OPTION` (checked on
+#: 0.10.2); older ones get no option.
+VECTOR_WIDTH_SINCE = (0, 10)
 
 
 def _has_avx512() -> bool:
@@ -141,12 +144,6 @@ def _has_avx512() -> bool:
     return False
 
 
-#: The first jaxlib known to have :data:`VECTOR_WIDTH_FLAG` (checked on
-#: 0.10.2). An XLA that does not know a flag in ``XLA_FLAGS`` aborts the
-#: process, so older ones are left alone.
-VECTOR_WIDTH_SINCE = (0, 10)
-
-
 def _jaxlib_version() -> tuple[int, ...]:
     try:
         import jaxlib
@@ -156,19 +153,24 @@ def _jaxlib_version() -> tuple[int, ...]:
         return (0,)
 
 
-def prefer_wide_vectors() -> bool:
-    """Ask XLA's CPU compiler for 512-bit vectors on AVX-512 CPUs (see
-    :data:`WIDE_VECTOR_BITS`), unless the caller's ``XLA_FLAGS`` already
-    set a width (``XLA_FLAGS=--xla_cpu_prefer_vector_width=256`` keeps
-    LLVM's default), and where jaxlib is at least
-    :data:`VECTOR_WIDTH_SINCE`. XLA reads ``XLA_FLAGS`` when its backends
-    start, so this takes effect only where no JAX computation has run yet
-    in the process. Returns whether the flag was added."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if VECTOR_WIDTH_FLAG in flags or not _has_avx512() or _jaxlib_version() < VECTOR_WIDTH_SINCE:
-        return False
-    os.environ["XLA_FLAGS"] = f"{flags} {VECTOR_WIDTH_FLAG}={WIDE_VECTOR_BITS}".strip()
-    return True
+_OPTIONS: dict | None = None
+
+
+def compiler_options() -> dict:
+    """XLA compile options for squealjax's kernels
+    (:func:`squealjax.kernels.batching.compiled` passes them to ``jax.jit``):
+    512-bit vectors on AVX-512 CPUs (see :data:`WIDE_VECTOR_BITS`) with a
+    jaxlib of at least :data:`VECTOR_WIDTH_SINCE`, unless ``XLA_FLAGS``
+    sets a width (``XLA_FLAGS=--xla_cpu_prefer_vector_width=256`` keeps
+    LLVM's default). Per compilation, not process-wide: the user's own JAX
+    code, and processes started from this one, compile as they would
+    without squealjax."""
+    global _OPTIONS
+    if _OPTIONS is None:
+        wide = (_has_avx512() and _jaxlib_version() >= VECTOR_WIDTH_SINCE
+                and VECTOR_WIDTH_OPTION not in os.environ.get("XLA_FLAGS", ""))
+        _OPTIONS = {VECTOR_WIDTH_OPTION: WIDE_VECTOR_BITS} if wide else {}
+    return dict(_OPTIONS)
 
 
 def compute_devices() -> list:

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from squealjax._precision import float64
-from squealjax.devices import IN_FLIGHT_PER_DEVICE, compute_devices
+from squealjax.devices import IN_FLIGHT_PER_DEVICE, compiler_options, compute_devices
 
 #: Default number of points per compiled chunk: large enough to amortise the
 #: dispatch overhead, small enough that a chunk's intermediates stay in cache
@@ -51,7 +51,7 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None, 
     :func:`evaluate` hands over: the varying params as a tuple of float64
     arrays in the order of ``names``, each of length ``width + HEAD``, whose
     points are ``arrays[i][offsets[i] : offsets[i] + width]`` (``offsets``
-    int32 ``(len(names),)``, each in ``[0, HEAD]``). The slack lets a chunk
+    int32 ``(len(names),)``, each in ``[0, HEAD - 1]``). The slack lets a chunk
     be a 64-byte aligned window of the caller's own array, which JAX takes
     without copying (see :class:`_Inputs`); the slicing fuses into the
     kernel's loop. ``device``: the jit is pinned to it (its numpy
@@ -62,8 +62,9 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None, 
     def per_point(varying, fixed):
         return point_fn(*static, {**fixed, **varying})
 
+    options = compiler_options() or None  # 512-bit vectors where they help (squealjax.devices)
     if names is None:
-        return jax.jit(jax.vmap(per_point, in_axes=(0, None)))
+        return jax.jit(jax.vmap(per_point, in_axes=(0, None)), compiler_options=options)
 
     def run(arrays, offsets, fixed):
         width = arrays[0].shape[0] - HEAD
@@ -72,9 +73,9 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None, 
         return jax.vmap(per_point, in_axes=(0, None))(columns, fixed)
 
     if device is None:
-        return jax.jit(run)
+        return jax.jit(run, compiler_options=options)
     pinned = jax.sharding.SingleDeviceSharding(device)
-    return jax.jit(run, in_shardings=pinned, out_shardings=pinned)
+    return jax.jit(run, in_shardings=pinned, out_shardings=pinned, compiler_options=options)
 
 
 #: Compiled chunk lengths are multiples of this (AVX-512's doubles per
