@@ -330,8 +330,8 @@ def test_critical_auto_equals_eigenvalues(name, over, lo, hi):
     # Each search stops where its own indicator is within rounding noise of
     # zero (the fast one at critical_hurwitz.NOISE_LEVEL, LAPACK's margin
     # jitters by ~1e-12 1/s), a band ~1e-11 wide in the speed that widens to
-    # ~1e-10 where the growth rate crosses zero flatly (the quartic module
-    # docstring: worst 1.3e-10 of 16384 points), and which point of the band
+    # ~2e-10 where the growth rate crosses zero flatly (measured in review:
+    # worst 1.7e-10 of 9260 crossings), and which point of the band
     # is reported depends on the search's path; the boundaries themselves
     # differ by up to (kappa - 1) times the tolerance's shift (KAPPA_SLACK):
     # the documented agreement is 1e-9. (1e-10 held here until the ITP steps

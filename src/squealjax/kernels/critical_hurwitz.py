@@ -43,14 +43,15 @@ Takahashi 2021, ACM TOMS 47(1) 5: bisection's worst case plus one step,
 superlinear on smooth functions) in ``over`` (final bracket ratio
 ``1 + rtol`` for log scans, width ``rtol`` times the scan bracket's upper
 end for linear ones): with a light truncation (:data:`ITP_KAPPA1`) von
-Wagner's crossings take at most 6 steps (all but ~1 of 32768 random points;
+Wagner's crossings take at most 6 steps (all but 0-3 of 32768 random points;
 many end at the noise stop below) instead of bisection's ~38;
 :data:`ITP_STEPS` run for every point, and the slower ones get a second
 pass with more.
 The value reported is the unstable end of a bracket of relative width at
 most ``rtol``, or the point where the value is within rounding noise of zero
 (:data:`NOISE_LEVEL`; H3 is a small difference of large terms, so its sign
-is noise within ~1e-11 relative of von Wagner's crossings: below that no
+is noise within ~1e-11 relative of most of von Wagner's crossings, up to
+~2e-10 where the growth rate crosses zero flatly: below that no
 bracket means anything).
 
 Fusion. XLA's CPU fusion copies an elementwise producer into each of its
@@ -107,8 +108,8 @@ ITP_POWER = 2.0
 #: Crossings are smooth, so a light pull lets the steps converge like the
 #: secant method's: measured, points of 32768 not converged after 5, 6, 7
 #: steps (von Wagner, rtol 1e-10): 14990, 13388, 2283 with 0.2; 14577, 4954,
-#: 0 with 0.1; 11037, 0, 0 with 0.05 (at most 1 of 32768 after 6 for rtol
-#: 1e-8 to 1e-12 and two seeds; Popp's model 0). Shin's slow crossings
+#: 0 with 0.1; 11037, 0, 0 with 0.05 (0-3 of 32768 after 6 for rtol 1e-8 to
+#: 1e-12 and four seeds; Popp's model 0). Shin's slow crossings
 #: converge slower with a lighter pull (443 instead of 399 after 6-7 steps);
 #: they take the second pass.
 ITP_KAPPA1 = 0.05
