@@ -244,7 +244,9 @@ def _kernel_primitives(point_fn, static, model, exclude=()):
     fixed = {k: v for k, v in values.items() if k != name}
     varying = {name: np.full(4, float(values[name]))}
     with jax.enable_x64(True):
-        return _primitives(jax.make_jaxpr(batching.compiled(point_fn, *static))(varying, fixed).jaxpr)
+        # traced as the top-level jit it is (make_jaxpr would nest it, and a
+        # jit with compiler_options must be top-level)
+        return _primitives(batching.compiled(point_fn, *static).trace(varying, fixed).jaxpr.jaxpr)
 
 
 @pytest.mark.parametrize("name", ["vonwagner", "popp", "shin", "hoffmann"])
