@@ -265,10 +265,8 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     ref_res, rfirst, rbest = timed(
         lambda: sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **sub_ref), 0)
     cvalues, cshape = sj.model("vonwagner").resolve(cpoints, exclude=("Omega",))
-    search = sj.Options().search
-    fast_static = (sj.model("vonwagner"), "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)
     with jax.enable_x64(True):
-        flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast_static, cvalues, cshape)[3]
+        flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz, critical_static(), cvalues, cshape)[3]
     fallback_share = float(np.mean(flags != critical_hurwitz.FALLBACK_NONE))
     a, b = res.value[:n_crit_ref], ref_res.value
     both = np.isfinite(a) & np.isfinite(b)
@@ -302,6 +300,17 @@ KERNELS_ALONE = {
 }
 
 
+def critical_static() -> tuple:
+    """The static arguments of the fast critical kernel for the benchmark's
+    search (von Wagner, ``Omega`` in 1e-2..1e4, the default :class:`Search`),
+    as :meth:`squealjax.Options.critical_result` builds them."""
+    import squealjax as sj
+
+    search = sj.Options().search
+    scan = tuple(float(x) for x in search.scan(1e-2, 1e4))
+    return sj.model("vonwagner"), "Omega", scan, search.is_log(1e-2, 1e4), search.rtol
+
+
 def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
     """Steady-state time of the compiled per-point kernel of ``kind`` (see
     :data:`KERNELS_ALONE`) on ``points``, already on the devices in the
@@ -316,10 +325,7 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
 
     mdl = sj.model("vonwagner")
     if kind == "critical":
-        search = sj.Options().search
-        scan = tuple(float(x) for x in search.scan(1e-2, 1e4))
-        fn = batching.compiled(critical_hurwitz.critical_point_hurwitz, mdl, "Omega", scan,
-                               search.is_log(1e-2, 1e4), search.rtol)
+        fn = batching.compiled(critical_hurwitz.critical_point_hurwitz, *critical_static())
         values, _ = mdl.resolve({k: v for k, v in points.items() if k != "Omega"}, exclude=("Omega",))
         chunk = batching.DEFAULT_CHUNK_SIZE
     else:
@@ -606,8 +612,9 @@ def main(argv=None, default_out: str = "bench.json") -> int:
             # what these kernels could reach here: cores x one pinned core, kernel alone, no overhead
             from squealjax.devices import usable_cores
 
-            result["ceiling"] = {"cores": usable_cores(),
-                                 **{kind: usable_cores() * rate for kind, rate in ok["one-core"]["kernels_alone"].items()}}
+            cores = usable_cores()
+            result["ceiling"] = {"cores": cores,
+                                 **{kind: cores * rate for kind, rate in ok["one-core"]["kernels_alone"].items()}}
         print("  compilation-cache experiment ...", flush=True)
         result["cache_experiment"] = run_cache_experiment()
     print_table(result)

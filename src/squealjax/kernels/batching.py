@@ -151,13 +151,14 @@ class _Inputs:
         """``(arrays, offsets, n, buffer)``: the points ``start : start + n``
         (``n <= size``) as :func:`compiled` takes them, and the copy buffer
         they use (None: all windows) for :meth:`release`."""
-        parts, offsets, buf, n = [], np.zeros(len(self.arrays), np.int32), None, 0
+        parts, offsets, buf = [], np.zeros(len(self.arrays), np.int32), None
+        total = self.arrays[0].shape[0]  # every array holds all the points
+        n = min(self.size, total - start)
         for i, (v, first) in enumerate(zip(self.arrays, self.first_aligned)):
-            n = min(self.size, v.shape[0] - start)
             if first is not None:
                 offset = (start - first) % HEAD
                 begin = start - offset
-                if begin >= 0 and begin + self.width + HEAD <= v.shape[0]:
+                if begin >= 0 and begin + self.width + HEAD <= total:
                     parts.append(v[begin : begin + self.width + HEAD])
                     offsets[i] = offset
                     continue
