@@ -70,7 +70,7 @@ factorisation's residual is not at rounding level.
 Tier 3, the reference itself (LAPACK ``geev`` on the state matrix).
 
 Classification only (``is_stable``). :func:`tier1_class` is tier 1 without
-its continuous value, one fused loop from a model's entries
+its continuous value and with a coarser bound of ``H3``, one fused loop from a model's entries
 (:meth:`squealjax.models.Model.entries`) to an int8 code; on the points it
 leaves open, :func:`tier1b_class` decides the lightly unstable ones (growth
 rate above ``1.5 * base * kappa_hat``, ``kappa_hat`` the condition number
@@ -407,6 +407,14 @@ def _hurwitz_decided_by_sums(c, shifted_sums, rounding):
     h3 = c3 * c2 * c1 - c4 * c1 * c1 - c3 * c3 * c0
     bh = (BAND_FACTOR * (3.0 * rounding + HURWITZ_ROUNDING) * _EPS) * (s3 * s2 * s1 + s4 * s1 * s1 + s3 * s3 * s0)
     return _decide(c, tuple(rounding * _EPS * x for x in shifted_sums), h3, bh)
+
+
+def _shifted_decision(a, sums, s):
+    """``(certainly_stable, certainly_unstable)`` of the Lienard-Chipart test
+    of ``p(mu + s)`` (``s >= 0``) with :func:`_hurwitz_decided_by_sums`'s
+    coarser bound of ``H3``: for classification only, where no value is
+    needed."""
+    return _hurwitz_decided_by_sums(_taylor_shift(a, s), _taylor_shift(sums, s), COEFFICIENT_ROUNDING)
 
 
 def _positive_leading(c):
@@ -938,18 +946,22 @@ def tier1_class(M, D, K):
     :data:`CLASS_UNSTABLE` or :data:`CLASS_OPEN` (decide with
     :func:`hurwitz_indicator`).
 
-    The same decisions as :func:`hurwitz_test`, without its continuous value
-    (whose divisions XLA then drops), on unstaged inputs: for von Wagner's
-    model one fused loop from the parameters to the code, with the model's
-    matrices given as entries (:meth:`squealjax.models.Model.entries`).
+    The test of :func:`hurwitz_test` without its continuous value (whose
+    divisions XLA then drops) and with the coarser rounding bound of ``H3``
+    (:func:`_shifted_decision`): it decides a subset of :func:`hurwitz_test`'s
+    points, the same ones on random points of every built-in model (measured
+    on 2^17 each), and tier 1 runs ~5% faster (von Wagner, one core: 8.9e7 ->
+    9.3-9.5e7 points/s). On unstaged inputs: for von Wagner's model one fused
+    loop from the parameters to the code, with the model's matrices given as
+    entries (:meth:`squealjax.models.Model.entries`).
 
     Args:
         M, D, K: arrays ``(..., 2, 2)`` or tuples of their four entries.
     """
     a, sums = _coefficients_and_sums(M, D, K)
     base, _ = _tolerances(M, D, K, a[0])
-    _, stable, _ = _shifted_hurwitz(a, sums, base)
-    _, _, unstable = _shifted_hurwitz(a, sums, base * KAPPA_CAP)
+    stable, _ = _shifted_decision(a, sums, base)
+    _, unstable = _shifted_decision(a, sums, base * KAPPA_CAP)
     code = jnp.where(stable, CLASS_STABLE, jnp.where(unstable, CLASS_UNSTABLE, CLASS_OPEN))
     return code.astype(jnp.int8)
 
@@ -987,7 +999,7 @@ def tier1b_class(M, D, K):
     kappa = pair_condition_number(M, D, K, a, base, bal)
     trusted = jnp.isfinite(kappa) & (kappa <= KAPPA_TRUSTED)
     shift = base * jnp.where(trusted, jnp.maximum(kappa, 1.0), KAPPA_CAP) * (1.0 + KAPPA_MARGIN)
-    _, _, unstable = _shifted_hurwitz(a, sums, jnp.minimum(shift, base * KAPPA_CAP))
+    _, unstable = _shifted_decision(a, sums, jnp.minimum(shift, base * KAPPA_CAP))
     return jnp.where(unstable, CLASS_UNSTABLE, CLASS_OPEN).astype(jnp.int8)
 
 
