@@ -192,6 +192,60 @@ def test_laurent_scan_never_contradicts_the_general_scan(name, over, lo, hi):
     assert u1.any() and s1.any()
 
 
+@pytest.mark.parametrize("name, over, lo, hi, points, group", [
+    ("vonwagner", "Omega", 1e-2, 1e4, 128, 16), ("vonwagner", "Omega", 1e-2, 1e4, 24, 2),
+    ("vonwagner", "k", 1e5, 1e8, 40, 16), ("shin", "N", 0.0, 5000.0, 40, 4),
+])
+def test_a_shared_bound_decides_a_subset_of_the_per_value_scan(name, over, lo, hi, points, group, monkeypatch):
+    # one rounding bound per group of values (each power's largest |x|^k over
+    # the group) bounds every value's abs-sums from above, by at most
+    # BOUND_LOOSENESS per term: where the grouped scan decides, it decides as
+    # the per-value bound does, and it leaves open almost nothing more
+    mdl = model(name)
+    p = R.random_params(name, np.random.default_rng(15), 1024, exclude=(over,))
+    scan = tuple(float(x) for x in sj.Search(scan_points=points).scan(lo, hi))
+    decide, seen = critical_hurwitz.quartic._hurwitz_decided_by_sums, []
+
+    def recording(c, sums, rounding):
+        seen.append(jnp.stack(sums))
+        return decide(c, sums, rounding)
+
+    monkeypatch.setattr(critical_hurwitz.quartic, "_hurwitz_decided_by_sums", recording)
+
+    def per(q):
+        seen.clear()
+        cl = critical_hurwitz._laurent_classifier(mdl, over, {**q}, scan)
+        assert cl.size == group
+        single = [cl(i) for i in range(len(scan))]
+        grouped = [d for g in range(0, len(scan), cl.size)
+                   for d in cl.group(g // cl.size, min(cl.size, len(scan) - g))]
+        flags = jnp.array([[*single[i], *grouped[i]] for i in range(len(scan))])
+        return flags, jnp.stack(seen[: len(scan)]), jnp.stack(seen[len(scan) :])
+
+    values, _ = mdl.resolve(p, exclude=(over,))
+    shape = np.broadcast_shapes(*(np.shape(v) for v in values.values()))
+    batched = {k: jnp.asarray(np.broadcast_to(v, shape)) for k, v in values.items()}
+    flags, sums, grouped_sums = (np.asarray(x) for x in jax.jit(jax.vmap(per))(batched))
+    assert (grouped_sums >= sums).all()
+    assert (grouped_sums <= critical_hurwitz.BOUND_LOOSENESS * (1 + 1e-12) * sums).all()
+    s1, u1, sg, ug = (flags[..., i] for i in range(4))
+    assert not ((sg & ~s1) | (ug & ~u1)).any()  # grouped decisions are per-value decisions
+    decided, decided_grouped = (s1 | u1).mean(), (sg | ug).mean()
+    assert decided_grouped > 0.99 * decided and sg.any() and ug.any()
+
+
+def test_bound_groups_follow_the_scan():
+    def group(points, lo, hi, powers):
+        x = np.asarray(sj.Search(scan_points=points).scan(lo, hi))
+        return critical_hurwitz.bound_group({k: np.abs(v) for k, v in quartic_laurent.powers_table(powers, x).items()})
+
+    assert group(128, 1e-2, 1e4, (-1, 0, 1, 2)) == 16  # factor 5.1 a group: 26x for x^2
+    assert group(32, 1e-2, 1e4, (-1, 0, 1, 2)) == 4
+    assert group(128, 1e-2, 1e4, (0,)) == critical_hurwitz.BOUND_GROUP_MAX  # nothing to loosen
+    assert group(3, 1e-2, 1e4, (-1, 0, 1, 2)) == 1  # a factor 100 a step: every value its own bound
+    assert group(128, 0.0, 2.0, (0, 1, 2)) == 4  # 0 counts as the first non-zero value
+
+
 def test_laurent_scan_next_to_the_vonwagner_boundary():
     # scan values within 1e-4 .. 1e-8 relative of each point's crossing: no
     # contradiction anywhere; 1e-4 away always decided, 1e-6 mostly (87% of

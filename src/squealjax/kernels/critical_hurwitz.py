@@ -26,7 +26,8 @@ constant ``s`` per point has Laurent coefficients, computed once per point
 (:mod:`squealjax.kernels.quartic_laurent`), and a scan value costs a dot
 product with its powers per coefficient instead of rebuilding the model
 (~80 operations instead of ~260: 305 instead of 975 ns a point for the
-128-value scan on one core, measured). The
+128-value scan on one core, measured), and up to 16 consecutive values share
+one rounding bound (half of those operations; see :func:`bound_group`). The
 refinement below always evaluates the model itself. See
 :func:`_laurent_classifier` for what the constant shift changes.
 
@@ -138,11 +139,19 @@ LONG_ITP_STEPS = 48
 #: 3944 with 16; 4 leaves a margin for builders longer than von Wagner's.
 SCAN_UNROLL = 16
 GENERAL_SCAN_UNROLL = 4
+#: The Laurent scan's values share one rounding bound per group of at most
+#: this many (:func:`bound_group`), as long as that loosens no value's bound
+#: term by more than :data:`BOUND_LOOSENESS`: measured on 65536 random von
+#: Wagner points (Omega over 1e-2..1e4, 128 values) reference fallbacks went
+#: 88, 89, 90, 91 for 1, 4, 8, 16 values a bound (looseness 1, 2, 4.6, 26)
+#: and 2489 for 32 (840): that scan gets 16.
+BOUND_GROUP_MAX = 16
+BOUND_LOOSENESS = 32.0
 
 __all__ = [
     "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
-    "KAPPA_SLACK", "LONG_ITP_STEPS", "NOISE_LEVEL",
-    "critical_point_hurwitz", "critical_point_hurwitz_long",
+    "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_SLACK", "LONG_ITP_STEPS", "NOISE_LEVEL",
+    "bound_group", "critical_point_hurwitz", "critical_point_hurwitz_long",
 ]
 
 
@@ -180,12 +189,53 @@ def _kappa_hat(model, over, params, x):
     return jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
 
 
+def bound_group(abs_powers: dict[int, np.ndarray]) -> int:
+    """Scan values that share one rounding bound in the Laurent scan: the
+    largest ``G`` in ``BOUND_GROUP_MAX, .../2, ..., 1`` for which replacing
+    each value's ``|x|^k`` by its group's largest, for every power ``k``,
+    loosens no value's term by more than :data:`BOUND_LOOSENESS` (a zero
+    ``|x|^k`` counts as the smallest non-zero one of the scan).
+
+    ``abs_powers``: ``{k: |x|^k over the scan values}``. 128 log-spaced
+    values over 1e-2..1e4 and powers -1..2 (von Wagner's ``Omega``): 16
+    (a group spans a factor 5.1 in ``x``: 26x for ``x^2``); 32 values over
+    the same range: 4."""
+    size = len(next(iter(abs_powers.values()))) if abs_powers else 1
+    group = BOUND_GROUP_MAX
+    while group > 1:
+        worst = 1.0
+        for v in abs_powers.values():
+            positive = v[v > 0]
+            if positive.size == 0:
+                continue  # the power vanishes on the whole scan
+            v = np.where(v > 0, v, positive.min())
+            for start in range(0, size, group):
+                part = v[start : start + group]
+                worst = max(worst, float(part.max() / part.min()))
+        if worst <= BOUND_LOOSENESS:
+            break
+        group //= 2
+    return group
+
+
 def _laurent_classifier(model, over, params, scan):
     """``classify(i) -> (stable, unstable)`` at scan value ``i``, from the
     quartic's Laurent coefficients in ``over``
     (:mod:`squealjax.kernels.quartic_laurent`), or None where the model is
     not Laurent in ``over``, the scan is not concrete, or a negative power
     meets a scan value ``<= 0``.
+
+    ``classify.group(g, count=classify.size)`` is the same test on the
+    ``count`` values from ``g * classify.size`` on, with one rounding bound
+    for all of them (:func:`bound_group`): each abs-sum ``S_i`` is
+    ``sum_k |c_ik| |x|^k``, a sum of non-negative terms, so evaluating it
+    with each power's largest ``|x|^k`` over the group bounds every value's
+    ``S_i`` from above, and the test stays rigorous; it only decides fewer
+    values (the band is up to :data:`BOUND_LOOSENESS` times wider, still
+    ~1e-12 relative). Half of a value's operations were its bound: 16
+    values a bound make the whole critical kernel 23% faster (von Wagner,
+    one core: 2.71 -> 3.35M points/s) for 3 more reference fallbacks in
+    65536 random points (88 -> 91; 32 values a bound: 2489).
 
     The shift is one constant per point, ``s = max(base(lo), base(hi))``,
     not each scan value's own ``base`` (which would need the state matrix's
@@ -215,21 +265,31 @@ def _laurent_classifier(model, over, params, scan):
     shifted = lq.shifted(s)
     rounding = lq.rounding()
     powers = quartic_laurent.powers_table(lq.powers, values)
+    abs_powers = {k: np.abs(v) for k, v in powers.items()}
     table = {k: jnp.asarray(v) for k, v in powers.items()}
-    abs_table = {k: jnp.asarray(np.abs(v)) for k, v in powers.items()}
+    abs_table = {k: jnp.asarray(v) for k, v in abs_powers.items()}
+    size = bound_group(abs_powers)
+    # each power's largest |x|^k over each group of `size` values (the last
+    # group may be shorter)
+    group_table = {k: jnp.asarray(np.array([v[g : g + size].max() for g in range(0, len(values), size)]))
+                   for k, v in abs_powers.items()}
 
-    def classify(i):
-        xs = {k: v[i] for k, v in table.items()}
-        ax = {k: v[i] for k, v in abs_table.items()}
+    def at(c, which, powers):
+        terms = [t[which] * powers[k] for k, t in c.items()]
+        return sum(terms[1:], terms[0]) if terms else jnp.float64(0.0)
 
-        def at(c, which, powers):
-            terms = [t[which] * powers[k] for k, t in c.items()]
-            return sum(terms[1:], terms[0]) if terms else jnp.float64(0.0)
-
-        c = tuple(at(ci, 0, xs) for ci in shifted)
-        sums = tuple(at(ci, 1, ax) for ci in shifted)
+    def decide(i, sums):
+        c = tuple(at(ci, 0, {k: v[i] for k, v in table.items()}) for ci in shifted)
         return quartic._hurwitz_decided_by_sums(c, sums, rounding)
 
+    def classify(i):
+        return decide(i, tuple(at(ci, 1, {k: v[i] for k, v in abs_table.items()}) for ci in shifted))
+
+    def group(g, count=size):
+        sums = tuple(at(ci, 1, {k: v[g] for k, v in group_table.items()}) for ci in shifted)
+        return [decide(g * size + t, sums) for t in range(count)]
+
+    classify.group, classify.size = group, size
     return classify
 
 
@@ -276,8 +336,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         def classify(i):
             return _classify(model, over, params, scan[i])
 
-    def scan_step(i, state):
-        stable, unstable = classify(i)
+    def advance(i, state, stable, unstable):
         first1 = state & ((1 << bits) - 1)
         changes = (state >> bits) & ((1 << bits) - 1)
         previous = (state >> (2 * bits)) & 1
@@ -288,7 +347,25 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         band = band | (~(stable | unstable)).astype(jnp.int64)
         return first1 | (changes << bits) | (u << (2 * bits)) | (band << (2 * bits + 1))
 
-    state = jax.lax.fori_loop(0, size, scan_step, jnp.int64(0), unroll=unroll)
+    group = getattr(classify, "group", None)
+    if group is None:  # the general scan: one value a step
+        def scan_step(i, state):
+            return advance(i, state, *classify(i))
+
+        state = jax.lax.fori_loop(0, size, scan_step, jnp.int64(0), unroll=unroll)
+    else:  # the Laurent scan: a group of values sharing one bound a step
+        g_size = classify.size
+        full = size // g_size
+
+        def group_step(g, state):
+            for t, decided in enumerate(group(g)):
+                state = advance(g * g_size + t, state, *decided)
+            return state
+
+        state = jax.lax.fori_loop(0, full, group_step, jnp.int64(0), unroll=max(1, unroll // g_size))
+        if size > full * g_size:  # the last, shorter group
+            for t, decided in enumerate(group(full, size - full * g_size)):
+                state = advance(full * g_size + t, state, *decided)
     first = (state & ((1 << bits) - 1)).astype(jnp.int32) - 1
     changes = ((state >> bits) & ((1 << bits) - 1)).astype(jnp.int32)
     band = ((state >> (2 * bits + 1)) & 1) == 1
