@@ -277,6 +277,14 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
                   "compared_points": int(n_crit_ref)},
         note="scan 128 + ITP on the shifted Hurwitz value, rtol 1e-12, lo=1e-2, hi=1e4 "
         f"(fallback to the tiered search: {fallback_share:.2%} of points)")
+    # the same on a smaller call: each call's later passes (the slow crossings'
+    # second ITP pass, the reference search on the few flagged points) take
+    # a few ms however many points it has
+    small = min(n_crit, 1 << 16)
+    spoints = {k: v[:small] for k, v in cpoints.items()}
+    _, sfirst, sbest = timed(lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **spoints), reps)
+    row(f"squealjax critical Omega (auto), {small} points a call", "critical", small, sfirst, sbest,
+        note="as above on the first points: the later passes' fixed cost per call shows")
     row("squealjax critical Omega (method='eigenvalues')", "critical", n_crit_ref, rfirst, rbest,
         note=f"LAPACK path on the first {n_crit_ref} points, timed once")
     npts = {k: v[:n_numpy_crit] for k, v in cpoints.items()}
@@ -564,7 +572,8 @@ def print_table(result: dict) -> None:
 def main(argv=None, default_out: str = "bench.json") -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=1 << 20, help="points of the stability/eigenvalue rows")
-    ap.add_argument("--critical-points", type=int, default=1 << 16, help="points of the critical row (auto)")
+    ap.add_argument("--critical-points", type=int, default=1 << 20,
+                    help="points of the critical row (auto), one call; a second row times 2^16 of them")
     ap.add_argument("--critical-ref-points", type=int, default=2048, help="points of the LAPACK critical row")
     ap.add_argument("--numpy-critical-points", type=int, default=1024, help="points of the numpy bisection")
     ap.add_argument("--sweep-points", type=int, default=1 << 20, help="points of the sweep row (0: skip)")
@@ -600,7 +609,7 @@ def main(argv=None, default_out: str = "bench.json") -> int:
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     if not args.no_experiments:
         print("  cores experiment ...", flush=True)
-        result["cores_experiment"] = [run_worker(c, min(args.points, 1 << 20), min(args.critical_points, 1 << 16))
+        result["cores_experiment"] = [run_worker(c, min(args.points, 1 << 20), min(args.critical_points, 1 << 20))
                                       for c in WORKER_CONFIGS]
         ok = {r["config"]: r for r in result["cores_experiment"] if "error" not in r}
         if "one-core" in ok:
