@@ -130,6 +130,8 @@ MALFORMED = [
     (replace('model = "vonwagner"', "model = 3"), r"model: must be a string, got 3 \(an integer\)"),
     (replace('title = "Fig. 11', 'title = ["Fig. 11'), r"invalid TOML|title: must be a string"),
     (replace('method = "auto"', 'method = "fast"'), r"method: unknown method 'fast'; valid: 'auto', 'eigenvalues'"),
+    (add(None, 'compression = "zip"'), r"compression: unknown compression 'zip'; valid: 'gzip', 'lzf', 'none'"),
+    (add(None, "compression = false"), r"compression: must be a string, got false"),
     (replace("chunk_size = 65536", "chunk_size = 0"), r"chunk_size: must be an integer >= 1, got 0"),
     (replace("chunk_size = 65536", 'chunk_size = "big"'), r"chunk_size: must be an integer .*a string"),
     (replace("chunk_size = 65536", "chunk_size = 1024.0"), r"chunk_size: .*write 1024 without a decimal point"),
@@ -333,3 +335,12 @@ def test_complete_examples_in_the_user_documentation_parse():
     fragment = next(b for b in blocks if b.startswith("[derived]\nN0 = \"1800 / mu\"  "))
     s = parse_spec(MINIMAL + fragment)
     assert [n for n, _ in s.derived] == ["N0", "d", "k_t"]
+
+
+def test_compression_is_read_and_leaves_the_digest_alone():
+    base = parse_spec(EXAMPLE)
+    assert base.compression == "gzip"
+    for name in ("gzip", "lzf", "none"):
+        spec = parse_spec(f'compression = "{name}"\n' + EXAMPLE)
+        assert spec.compression == name
+        assert spec.digest == base.digest  # how the numbers are stored, not which

@@ -95,6 +95,18 @@ def test_layout_is_as_documented(map_file):
         assert f["_progress/chunk_done"][...].all()
 
 
+@pytest.mark.parametrize("compression, filter_name", [("lzf", "lzf"), ("none", None)])
+def test_compression_changes_the_storage_not_the_numbers(map_file, tmp_path, compression, filter_name):
+    spec, path = map_file
+    other = tmp_path / f"{compression}.h5"
+    run_sweep(parse_spec(f'compression = "{compression}"\n' + SPEC_2D), other)
+    with h5py.File(path, "r") as f, h5py.File(other, "r") as g:
+        assert g.attrs["spec_digest"] == f.attrs["spec_digest"]
+        for name in ("critical", "status", "changes", "growth_rate", "stable"):
+            assert g[name].compression == filter_name
+            np.testing.assert_array_equal(g[name][...], f[name][...])
+
+
 def test_opens_in_xarray_with_labelled_dimensions(map_file):
     xr = pytest.importorskip("xarray")
     _, path = map_file

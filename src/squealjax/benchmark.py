@@ -454,10 +454,11 @@ def run_cache_experiment() -> dict:
 # ---------------------------------------------------------------------------
 # the sweep row (end-to-end, HDF5)
 # ---------------------------------------------------------------------------
-def bench_sweep(points: int, kernel_points_per_s: float | None, reps: int = 1) -> dict:
+def bench_sweep(points: int, kernel_points_per_s: float | None, reps: int = 1, compression: str = "gzip") -> dict:
     """A ``points``-point critical-speed map of von Wagner's model through the
     sweep runner into HDF5, end to end (spec parsing, chunking, kernel,
-    writing), against the critical kernel's own throughput.
+    writing), against the critical kernel's own throughput; ``compression``:
+    the sweep file's (the default gzip, or lzf, none).
 
     The sweep runner is imported lazily: where ``squealjax.sweep.run`` is
     missing the row is skipped with a note.
@@ -472,6 +473,7 @@ def bench_sweep(points: int, kernel_points_per_s: float | None, reps: int = 1) -
 title = "benchmark"
 model = "vonwagner"
 outputs = ["critical"]
+compression = "{compression}"
 
 [axes]
 mu = {{ start = 0.1, stop = 0.9, num = {side} }}
@@ -510,12 +512,13 @@ hi = 1e4
         kernel = min(kernel, time.perf_counter() - t0)
     pps = side * side / elapsed
     return {
-        "row": "sweep end-to-end (critical map -> HDF5)", "kind": "sweep", "points": side * side,
+        "row": "sweep end-to-end (critical map -> HDF5)" + ("" if compression == "gzip" else f", compression {compression}"),
+        "kind": "sweep", "points": side * side,
         "points_per_s": pps, "steady_s": elapsed, "compile_s": max(first - elapsed, 0.0),
         "peak_rss_mb": peak_rss_mb(), "file_mb": size / 2**20, "kernel_s": kernel,
         "sweep_over_kernel": elapsed / kernel,
         "accuracy": {"sweep_over_kernel": elapsed / kernel, "kernel_s": kernel},
-        "note": f"mu x N0 grid, kernel chunk {opts.chunk_size}; best of {max(1, reps)} runs after a first "
+        "note": f"mu x N0 grid, compression {compression}, kernel chunk {opts.chunk_size}; best of {max(1, reps)} runs after a first "
         "(its compile excluded, reported); "
         "kernel_s: Options.critical_result on the same points in memory",
     }
@@ -605,6 +608,8 @@ def main(argv=None, default_out: str = "bench.json") -> int:
     if args.sweep_points:
         print("  sweep end-to-end ...", flush=True)
         rows.append(bench_sweep(args.sweep_points, crit["points_per_s"], args.reps))
+        # compressing is computation: with every core running kernels it is not hidden
+        rows.append(bench_sweep(args.sweep_points, crit["points_per_s"], args.reps, compression="none"))
     result = {"machine": machine, "args": vars(args), "rows": rows, "targets": TARGETS,
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     if not args.no_experiments:

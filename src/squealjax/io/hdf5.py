@@ -58,6 +58,22 @@ class Dataset:
     trailing_axis: str | None = None  # name of the trailing dimension (one of Layout.trailing_axes)
 
 
+#: The storage filters a result file may use (``compression`` in a sweep
+#: file), as h5py's ``create_dataset`` arguments. gzip (level 1, after the
+#: byte shuffle) is read by every HDF5 tool (MATLAB, h5dump, netCDF-C);
+#: h5py's own lzf by h5py and what builds on it (xarray's h5netcdf engine,
+#: pandas) only. Measured on a 10^6-point critical map (2 cores, float64
+#: ``critical``: 8 MB raw): gzip 4.2 MB, ~96 ms of the writer thread's CPU;
+#: lzf 4.45 MB, ~46 ms; none 8 MB, ~8 ms. On a machine whose cores all
+#: compute, that time comes out of the kernels (the sweep took 1.65x, 1.5x
+#: and 1.37x the kernel alone).
+COMPRESSION = {
+    "gzip": {"compression": "gzip", "compression_opts": 1, "shuffle": True},
+    "lzf": {"compression": "lzf", "shuffle": True},
+    "none": {},
+}
+
+
 @dataclass(frozen=True)
 class Layout:
     """Everything needed to create a result file before any chunk is computed.
@@ -70,6 +86,7 @@ class Layout:
         attrs: root attributes (JSON-serialisable values or strings).
         digest: identifies the sweep; resume refuses a different one.
         trailing_axes: ``[(name, values)]`` for trailing dimensions (e.g. mode).
+        compression: the storage chunks' filter, a key of :data:`COMPRESSION`.
     """
 
     axes: Sequence[tuple[str, np.ndarray, str]]
@@ -79,6 +96,7 @@ class Layout:
     attrs: Mapping[str, object]
     digest: str
     trailing_axes: Sequence[tuple[str, np.ndarray]] = field(default_factory=tuple)
+    compression: str = "gzip"
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -204,12 +222,10 @@ class ResultWriter:
                 dtype=dtype,
                 fillvalue=spec.fill,
                 chunks=_storage_chunks(shape, spec.trailing, dtype.itemsize, unit),
-                # gzip (readable everywhere) at level 1: 2% larger files
-                # than level 4 for a critical map, and the writer thread
-                # takes less of the cores the kernels share with it
-                compression="gzip",
-                compression_opts=1,
-                shuffle=True,
+                # gzip at level 1: 2% larger files than level 4 for a
+                # critical map, and the writer thread takes less of the
+                # cores the kernels share with it (see COMPRESSION)
+                **COMPRESSION[layout.compression],
             )
             ds.attrs["units"] = spec.units
             ds.attrs["long_name"] = spec.long_name or spec.name

@@ -178,7 +178,7 @@ def layout_for(spec: SweepSpec) -> Layout:
         if spec.sample.operating is not None:
             datasets.append(Dataset("unstable_at_operating", "i1", -1, "-", OUTPUT_NAMES["unstable_at_operating"]))
     axes = [(a.name, a.values, "-" if a.name == SAMPLE_AXIS else model.parameter(a.name).unit) for a in spec.axes]
-    return Layout(axes, datasets, start, stop, _attributes(spec), spec.digest, trailing_axes)
+    return Layout(axes, datasets, start, stop, _attributes(spec), spec.digest, trailing_axes, spec.compression)
 
 
 def _attributes(spec: SweepSpec) -> dict[str, object]:

@@ -41,6 +41,10 @@ MAX_AXIS_POINTS = 100_000_000
 #: Version of the canonical form hashed by :attr:`SweepSpec.digest`.
 DIGEST_FORMAT = 1
 
+#: Storage filters of the result file (``compression``), as
+#: :data:`squealjax.io.hdf5.COMPRESSION` writes them.
+COMPRESSIONS = ("gzip", "lzf", "none")
+
 TOP_KEYS = (
     "title",
     "description",
@@ -48,6 +52,7 @@ TOP_KEYS = (
     "outputs",
     "method",
     "chunk_size",
+    "compression",
     "params",
     "axes",
     "derived",
@@ -134,6 +139,12 @@ class SweepSpec:
             ``critical`` when it is there.
         method: stability indicator, ``"auto"`` or ``"eigenvalues"``.
         chunk_size: most grid points per compiled chunk.
+        compression: the result file's storage filter, ``"gzip"`` (the
+            default, read by every HDF5 tool), ``"lzf"`` (h5py only, less
+            CPU) or ``"none"`` (least CPU, largest file); see
+            :data:`squealjax.io.hdf5.COMPRESSION`. Not part of
+            :attr:`digest`: it changes how the numbers are stored, never
+            which (a resumed file keeps its own).
         title, description: free text, or None.
         plot: figure hints.
         text: the TOML text as read.
@@ -151,6 +162,7 @@ class SweepSpec:
     outputs: tuple[str, ...]
     method: str = "auto"
     chunk_size: int = DEFAULT_CHUNK_SIZE
+    compression: str = "gzip"
     title: str | None = None
     description: str | None = None
     plot: PlotSpec = field(default_factory=PlotSpec)
@@ -194,7 +206,8 @@ class SweepSpec:
         layout: model (name and parameter defaults), params, axis values
         (hashed), derived formulas (normalised), critical search, outputs,
         method and chunk_size. Excludes title, description, plot hints,
-        comments and formatting.
+        compression (how the numbers are stored, not which), comments and
+        formatting.
         """
         mdl = self.model_obj
         crit = None
@@ -405,6 +418,11 @@ class _Parser:
         if method not in METHODS:
             raise self.error("method", f"unknown method {method!r}; valid: {', '.join(map(repr, METHODS))}")
         chunk_size = self.integer(doc.get("chunk_size", DEFAULT_CHUNK_SIZE), "chunk_size", 1)
+        compression = self.string(doc.get("compression", "gzip"), "compression")
+        if compression not in COMPRESSIONS:
+            raise self.error("compression", f"unknown compression {compression!r}; valid: "
+                             f"{', '.join(map(repr, COMPRESSIONS))} (gzip: every HDF5 tool reads it; "
+                             "lzf: h5py only, less CPU; none: least CPU, largest file)")
 
         # where each parameter gets its value from, to catch one given twice
         owner: dict[str, str] = {}
@@ -478,6 +496,7 @@ class _Parser:
             outputs=outputs,
             method=method,
             chunk_size=chunk_size,
+            compression=compression,
             title=title,
             description=description,
             plot=plot,
