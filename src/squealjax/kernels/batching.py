@@ -179,7 +179,7 @@ def dispatch_chunk(fn: Callable, batch: tuple, n: int, fixed: dict, device=None)
     """Start compiled ``fn`` (:func:`compiled` with ``names``, pinned to
     ``device`` unless that is None) on ``batch`` = ``(arrays, offsets)``
     (from :meth:`_Inputs.fill`, its first ``n`` points valid); ``fixed``:
-    the scalar parameters (a dict, on ``device``). Returns ``(n, outputs)``
+    the scalar parameters (a dict of numpy 0-d arrays). Returns ``(n, outputs)``
     with the outputs still computing (JAX dispatches asynchronously):
     :func:`collect` waits for them."""
     with float64():
@@ -287,8 +287,10 @@ def evaluate(
     else:
         devices = [None]
     window = IN_FLIGHT_PER_DEVICE * len(devices) if spread else 1
-    with float64():  # the scalars, placed once per device (not once per chunk: 30 us each)
-        fixed_on = {d: jax.device_put(fixed, d) if d is not None else fixed for d in devices}
+    # The scalars go with each chunk as the numpy values they are: the pinned
+    # jit's C++ dispatch places them in a few us; device_put of the dict,
+    # once per device and call, cost ~65 us a scalar (is_stable on 2^20 von
+    # Wagner points, two calls of five scalars on two devices: 15 -> 12 ms).
     fns = {d: compiled(point_fn, *static, names=names, device=d) for d in devices}
     inputs, results, in_flight = _Inputs([varying_full[k] for k in names], size, width), _Results(total), collections.deque()
 
@@ -300,7 +302,7 @@ def evaluate(
     for i, start in enumerate(starts):
         device = devices[i % len(devices)]
         arrays, offsets, n, buf = inputs.fill(start)
-        in_flight.append((start, buf, dispatch_chunk(fns[device], (arrays, offsets), n, fixed_on[device], device)))
+        in_flight.append((start, buf, dispatch_chunk(fns[device], (arrays, offsets), n, fixed, device)))
         if len(in_flight) >= window:
             finish()
     while in_flight:
