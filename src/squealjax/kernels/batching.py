@@ -43,7 +43,8 @@ REFERENCE_MIN_CHUNK = 4
 
 
 @functools.lru_cache(maxsize=256)
-def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None, device=None) -> Callable:
+def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None,
+             fixed_names: tuple[str, ...] | None = None, device=None) -> Callable:
     """``jit(vmap(point_fn(*static, params)))`` with varying params batched
     along axis 0 and fixed params broadcast. ``static`` must be hashable.
 
@@ -54,7 +55,10 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None, 
     int32 ``(len(names),)``, each in ``[0, HEAD - 1]``). The slack lets a chunk
     be a 64-byte aligned window of the caller's own array, which JAX takes
     without copying (see :class:`_Inputs`); the slicing fuses into the
-    kernel's loop. ``device``: the jit is pinned to it (its numpy
+    kernel's loop. With ``fixed_names`` as well, ``fixed`` is one float64
+    array ``(len(fixed_names),)`` of the scalar parameters in that order
+    (each argument costs the dispatch ~8 us: 70 -> 30 us a chunk for six
+    varying parameters and five scalars). ``device``: the jit is pinned to it (its numpy
     arguments then go straight there, in JAX's C++ dispatch: ~20 us for a
     chunk of six parameters, against ~140 us for ``device_put`` of them).
     """
@@ -70,6 +74,8 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None, 
         width = arrays[0].shape[0] - HEAD
         columns = {name: jax.lax.dynamic_slice(a, (offsets[i],), (width,))
                    for i, (name, a) in enumerate(zip(names, arrays))}
+        if fixed_names is not None:
+            fixed = {name: fixed[i] for i, name in enumerate(fixed_names)}
         return jax.vmap(per_point, in_axes=(0, None))(columns, fixed)
 
     if device is None:
@@ -179,7 +185,8 @@ def dispatch_chunk(fn: Callable, batch: tuple, n: int, fixed: dict, device=None)
     """Start compiled ``fn`` (:func:`compiled` with ``names``, pinned to
     ``device`` unless that is None) on ``batch`` = ``(arrays, offsets)``
     (from :meth:`_Inputs.fill`, its first ``n`` points valid); ``fixed``:
-    the scalar parameters (a dict of numpy 0-d arrays). Returns ``(n, outputs)``
+    the scalar parameters (as :func:`compiled` takes them: a dict, or one
+    float64 array with ``fixed_names``). Returns ``(n, outputs)``
     with the outputs still computing (JAX dispatches asynchronously):
     :func:`collect` waits for them."""
     with float64():
@@ -259,8 +266,12 @@ def evaluate(
         name = next(iter(fixed))
         varying_full = {name: np.broadcast_to(fixed.pop(name), (total,))}
     names = tuple(varying_full)
+    # float64 scalars travel as one array (one dispatch argument, not one each)
+    fixed_names = tuple(fixed) if all(np.asarray(v).dtype == np.float64 for v in fixed.values()) else None
+    if fixed_names is not None:
+        fixed = np.array([fixed[k] for k in fixed_names], dtype=np.float64)
     if total == 0:  # no points (an empty axis): empty outputs of the kernel's per-point shapes
-        fn = compiled(point_fn, *static, names=names)
+        fn = compiled(point_fn, *static, names=names, fixed_names=fixed_names)
         with float64():
             column = jax.ShapeDtypeStruct((1 + HEAD,), np.float64)
             spec = jax.eval_shape(fn, (column,) * len(names), np.zeros(len(names), np.int32), fixed)
@@ -291,7 +302,7 @@ def evaluate(
     # jit's C++ dispatch places them in a few us; device_put of the dict,
     # once per device and call, cost ~65 us a scalar (is_stable on 2^20 von
     # Wagner points, two calls of five scalars on two devices: 15 -> 12 ms).
-    fns = {d: compiled(point_fn, *static, names=names, device=d) for d in devices}
+    fns = {d: compiled(point_fn, *static, names=names, fixed_names=fixed_names, device=d) for d in devices}
     inputs, results, in_flight = _Inputs([varying_full[k] for k in names], size, width), _Results(total), collections.deque()
 
     def finish():
