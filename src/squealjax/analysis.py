@@ -262,7 +262,9 @@ class Options:
             value, status, changes, fallback = batching.evaluate(
                 critical_hurwitz.critical_point_hurwitz, fast, values, shape, self.chunk_size, spread=True
             )
-            value, status, changes, fallback = (np.array(x).reshape(-1) for x in (value, status, changes, fallback))
+            # evaluate's outputs are fresh arrays of this call: the later passes write into them
+            # (no copy: ~14 MB for 2^20 points)
+            value, status, changes, fallback = (np.asarray(x).reshape(-1) for x in (value, status, changes, fallback))
             slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
             if slow.size:  # slow crossings: the same kernel with more ITP steps
                 v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
