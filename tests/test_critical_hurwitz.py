@@ -307,3 +307,22 @@ def test_codes_of_the_classification_kernel():
     assert int(quartic.tier1_class(M, D, K)) == quartic.CLASS_STABLE  # 5 pi rad/s < 29.8
     M, D, K = R.matrices("vonwagner", {"Omega": 100.0}, R.PAPER_DEFAULTS)
     assert int(quartic.tier1_class(M, D, K)) == quartic.CLASS_UNSTABLE
+
+
+def test_keyword_order_shares_the_compilation():
+    # the same parameters given in another order are the same kernel call
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    omega = np.linspace(5.0, 60.0, 33)
+    first = sj.is_stable("vonwagner", Omega=omega, mu=0.31, k=1.1e6, d=np.full(33, 4.0))
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        again = sj.is_stable("vonwagner", d=np.full(33, 4.0), k=1.1e6, mu=0.31, Omega=omega)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    np.testing.assert_array_equal(first, again)

@@ -234,6 +234,40 @@ def test_a_shared_bound_decides_a_subset_of_the_per_value_scan(name, over, lo, h
     assert decided_grouped > 0.99 * decided and sg.any() and ug.any()
 
 
+@pytest.mark.parametrize("points", [17, 129])
+def test_grouped_scan_with_a_short_last_group_answers_as_one_bound_per_value(points, monkeypatch):
+    # 17 and 129 values leave a last group shorter than the others (sizes 2
+    # and 16): the kernel's results are those of the per-value scan (one
+    # value a group) wherever neither flags the point
+    mdl = model("vonwagner")
+    p = R.random_params("vonwagner", np.random.default_rng(16), 512, exclude=("Omega",))
+    values, _ = mdl.resolve(p, exclude=("Omega",))
+    shape = np.broadcast_shapes(*(np.shape(v) for v in values.values()))
+    batched = {k: jnp.asarray(np.broadcast_to(v, shape)) for k, v in values.items()}
+    scan = tuple(float(x) for x in sj.Search(scan_points=points).scan(1e-2, 1e4))
+
+    def run():  # a fresh jit: traced with the module's BOUND_GROUP_MAX of now
+        kernel = jax.jit(jax.vmap(lambda q: critical_hurwitz.critical_point_hurwitz(
+            mdl, "Omega", scan, True, 1e-12, q)))
+        return [np.asarray(x) for x in kernel(batched)]
+
+    group = critical_hurwitz._laurent_classifier(mdl, "Omega", {k: v[0] for k, v in batched.items()}, scan).size
+    assert points % group != 0
+    grouped = run()
+    monkeypatch.setattr(critical_hurwitz, "BOUND_GROUP_MAX", 1)
+    single = run()
+    # the scan's answers where neither sends the point to the reference (a
+    # coarse scan leaves many slow ITP brackets, flagged for the second pass)
+    scanned = (grouped[3] != critical_hurwitz.FALLBACK_REFERENCE) & (single[3] != critical_hurwitz.FALLBACK_REFERENCE)
+    assert scanned.mean() > 0.95
+    for a, b in zip(grouped[1:3], single[1:3]):
+        np.testing.assert_array_equal(a[scanned], b[scanned])
+    trusted = (grouped[3] == 0) & (single[3] == 0)
+    assert trusted.sum() > 100
+    np.testing.assert_array_equal(grouped[0][trusted], single[0][trusted])
+    assert (grouped[1] == sj.Status.CROSSING).any() and (grouped[1] == sj.Status.STABLE).any()
+
+
 def test_bound_groups_follow_the_scan():
     def group(points, lo, hi, powers):
         x = np.asarray(sj.Search(scan_points=points).scan(lo, hi))

@@ -365,3 +365,17 @@ def test_compilation_cache_helper(tmp_path):
         assert jax.config.jax_compilation_cache_dir == path
     finally:
         jax.config.update("jax_compilation_cache_dir", old)
+
+
+@pytest.mark.parametrize("name", ["vonwagner", "popp", "shin", "hoffmann"])
+def test_classification_tier_decides_a_subset_of_the_indicator_tier(name):
+    # tier1_class uses the coarse H3 bound: where it decides, tier 1 with the
+    # full bound (hurwitz_test) decides the same, and it decides almost as much
+    M, D, K = _matrices(name, R.random_params(name, np.random.default_rng(21), 4096))
+    with jax.enable_x64(True):
+        code = np.asarray(jax.jit(Q.tier1_class)(M, D, K))
+        value, decided = (np.asarray(x) for x in jax.jit(Q.hurwitz_test)(M, D, K))
+    stable, unstable = code == Q.CLASS_STABLE, code == Q.CLASS_UNSTABLE
+    assert (decided[stable] & (value[stable] <= 0)).all()
+    assert (decided[unstable] & (value[unstable] > 0)).all()
+    assert (stable | unstable).mean() >= 0.99 * decided.mean()

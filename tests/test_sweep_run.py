@@ -95,6 +95,16 @@ def test_layout_is_as_documented(map_file):
         assert f["_progress/chunk_done"][...].all()
 
 
+def test_an_unknown_compression_fails_before_a_file_is_made(tmp_path):
+    import dataclasses
+
+    from squealjax.sweep.run import layout_for
+
+    layout = layout_for(parse_spec(SPEC_2D))
+    with pytest.raises(ValueError, match="unknown compression 'zip'"):
+        dataclasses.replace(layout, compression="zip")
+
+
 @pytest.mark.parametrize("compression, filter_name", [("lzf", "lzf"), ("none", None)])
 def test_compression_changes_the_storage_not_the_numbers(map_file, tmp_path, compression, filter_name):
     spec, path = map_file

@@ -98,6 +98,10 @@ class Layout:
     trailing_axes: Sequence[tuple[str, np.ndarray]] = field(default_factory=tuple)
     compression: str = "gzip"
 
+    def __post_init__(self):
+        if self.compression not in COMPRESSION:  # before any file is opened
+            raise ValueError(f"unknown compression {self.compression!r}; valid: {', '.join(map(repr, COMPRESSION))}")
+
     @property
     def shape(self) -> tuple[int, ...]:
         return tuple(len(v) for _, v, _ in self.axes)
@@ -222,9 +226,9 @@ class ResultWriter:
                 dtype=dtype,
                 fillvalue=spec.fill,
                 chunks=_storage_chunks(shape, spec.trailing, dtype.itemsize, unit),
-                # gzip at level 1: 2% larger files than level 4 for a
-                # critical map, and the writer thread takes less of the
-                # cores the kernels share with it (see COMPRESSION)
+                # the sweep file's choice (see COMPRESSION; gzip at level 1:
+                # 2% larger files than level 4 for a critical map, and the
+                # writer thread takes less of the cores the kernels share)
                 **COMPRESSION[layout.compression],
             )
             ds.attrs["units"] = spec.units

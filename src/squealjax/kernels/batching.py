@@ -251,7 +251,8 @@ def evaluate(
 
     Returns:
         The kernel's outputs as numpy arrays of shape ``shape + per-point
-        shape``, or ``(len(at),) + per-point shape`` with ``at``.
+        shape``, or ``(len(at),) + per-point shape`` with ``at``: fresh,
+        writable arrays of this call (a caller may write into them).
     """
     total = int(np.prod(shape, dtype=np.int64))
     fixed = {k: v for k, v in params.items() if v.ndim == 0}
@@ -265,9 +266,10 @@ def evaluate(
     if not varying_full:  # every value a scalar: vmap still needs one mapped axis
         name = next(iter(fixed))
         varying_full = {name: np.broadcast_to(fixed.pop(name), (total,))}
-    names = tuple(varying_full)
+    # sorted: the same parameters given in another keyword order share the compilation
+    names = tuple(sorted(varying_full))
     # float64 scalars travel as one array (one dispatch argument, not one each)
-    fixed_names = tuple(fixed) if all(np.asarray(v).dtype == np.float64 for v in fixed.values()) else None
+    fixed_names = tuple(sorted(fixed)) if all(np.asarray(v).dtype == np.float64 for v in fixed.values()) else None
     if fixed_names is not None:
         fixed = np.array([fixed[k] for k in fixed_names], dtype=np.float64)
     if total == 0:  # no points (an empty axis): empty outputs of the kernel's per-point shapes

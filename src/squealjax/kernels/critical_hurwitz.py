@@ -194,7 +194,9 @@ def bound_group(abs_powers: dict[int, np.ndarray]) -> int:
     largest ``G`` in ``BOUND_GROUP_MAX, .../2, ..., 1`` for which replacing
     each value's ``|x|^k`` by its group's largest, for every power ``k``,
     loosens no value's term by more than :data:`BOUND_LOOSENESS` (a zero
-    ``|x|^k`` counts as the smallest non-zero one of the scan).
+    ``|x|^k``, or one below 1e-12 of the largest, counts as the smallest
+    non-zero one of the scan: at ``x = 0`` itself a term is loosened from 0).
+    Only speed depends on the choice: every group's bound is rigorous.
 
     ``abs_powers``: ``{k: |x|^k over the scan values}``. 128 log-spaced
     values over 1e-2..1e4 and powers -1..2 (von Wagner's ``Omega``): 16
@@ -205,6 +207,8 @@ def bound_group(abs_powers: dict[int, np.ndarray]) -> int:
     while group > 1:
         worst = 1.0
         for v in abs_powers.values():
+            # a rounded zero (linspace's 5.6e-17 for 0) counts as zero
+            v = np.where(v > 1e-12 * v.max(initial=0.0), v, 0.0)
             positive = v[v > 0]
             if positive.size == 0:
                 continue  # the power vanishes on the whole scan
