@@ -203,16 +203,17 @@ def bound_group(abs_powers: dict[int, np.ndarray]) -> int:
     (a group spans a factor 5.1 in ``x``: 26x for ``x^2``); 32 values over
     the same range: 4."""
     size = len(next(iter(abs_powers.values()))) if abs_powers else 1
+    terms = []  # each power's |x|^k with its zeros replaced as described
+    for v in abs_powers.values():
+        # a rounded zero (linspace's 5.6e-17 for 0) counts as zero
+        v = np.where(v > 1e-12 * v.max(initial=0.0), v, 0.0)
+        positive = v[v > 0]
+        if positive.size:  # else the power vanishes on the whole scan
+            terms.append(np.where(v > 0, v, positive.min()))
     group = BOUND_GROUP_MAX
     while group > 1:
         worst = 1.0
-        for v in abs_powers.values():
-            # a rounded zero (linspace's 5.6e-17 for 0) counts as zero
-            v = np.where(v > 1e-12 * v.max(initial=0.0), v, 0.0)
-            positive = v[v > 0]
-            if positive.size == 0:
-                continue  # the power vanishes on the whole scan
-            v = np.where(v > 0, v, positive.min())
+        for v in terms:
             for start in range(0, size, group):
                 part = v[start : start + group]
                 worst = max(worst, float(part.max() / part.min()))
@@ -361,15 +362,14 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         g_size = classify.size
         full = size // g_size
 
-        def group_step(g, state):
-            for t, decided in enumerate(group(g)):
+        def group_step(g, state, count=g_size):
+            for t, decided in enumerate(group(g, count)):
                 state = advance(g * g_size + t, state, *decided)
             return state
 
         state = jax.lax.fori_loop(0, full, group_step, jnp.int64(0), unroll=max(1, unroll // g_size))
         if size > full * g_size:  # the last, shorter group
-            for t, decided in enumerate(group(full, size - full * g_size)):
-                state = advance(full * g_size + t, state, *decided)
+            state = group_step(full, state, size - full * g_size)
     first = (state & ((1 << bits) - 1)).astype(jnp.int32) - 1
     changes = ((state >> bits) & ((1 << bits) - 1)).astype(jnp.int32)
     band = ((state >> (2 * bits + 1)) & 1) == 1

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from squealjax.errors import ParameterError, SpecError, UnknownModelError
+from squealjax.io.hdf5 import COMPRESSION
 from squealjax.kernels.critical import Search
 from squealjax.models import Model
 from squealjax.models import model as lookup_model
@@ -40,10 +41,6 @@ DEFAULT_CHUNK_SIZE = 65536
 MAX_AXIS_POINTS = 100_000_000
 #: Version of the canonical form hashed by :attr:`SweepSpec.digest`.
 DIGEST_FORMAT = 1
-
-#: Storage filters of the result file (``compression``), as
-#: :data:`squealjax.io.hdf5.COMPRESSION` writes them.
-COMPRESSIONS = ("gzip", "lzf", "none")
 
 TOP_KEYS = (
     "title",
@@ -419,9 +416,9 @@ class _Parser:
             raise self.error("method", f"unknown method {method!r}; valid: {', '.join(map(repr, METHODS))}")
         chunk_size = self.integer(doc.get("chunk_size", DEFAULT_CHUNK_SIZE), "chunk_size", 1)
         compression = self.string(doc.get("compression", "gzip"), "compression")
-        if compression not in COMPRESSIONS:
+        if compression not in COMPRESSION:
             raise self.error("compression", f"unknown compression {compression!r}; valid: "
-                             f"{', '.join(map(repr, COMPRESSIONS))} (gzip: every HDF5 tool reads it; "
+                             f"{', '.join(map(repr, COMPRESSION))} (gzip: every HDF5 tool reads it; "
                              "lzf: h5py only, less CPU; none: least CPU, largest file)")
 
         # where each parameter gets its value from, to catch one given twice
