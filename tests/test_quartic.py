@@ -140,6 +140,60 @@ def test_tolerance_follows_the_reference():
         np.testing.assert_allclose(bal, np.sqrt(n21), rtol=1e-13)
 
 
+def test_rsqrt_below_is_below_and_within_5e_6():
+    """The multiplication-only 1/sqrt of the tier-1 tolerance bracket, against
+    numpy's correctly rounded sqrt: never above the root (beyond the last
+    bit's rounding) and below it by < 5e-6, over every binade's worth of
+    exponents (the guess repeats every two binades: 2^20 mantissas of an
+    even and of an odd one) and random values over the whole normal range."""
+    rng = np.random.default_rng(31)
+    mant = 1.0 + np.arange(1 << 20) / (1 << 20)
+    x = np.concatenate([mant, 2.0 * mant, 2.0 ** rng.uniform(-1021, 1023, 1 << 16),
+                        [Q._TINY, Q._MAX, 1.0, 4.0, 2.0]])
+    with jax.enable_x64(True):
+        y = np.asarray(jax.jit(Q._rsqrt_below)(jnp.asarray(x)))
+    ratio = y * np.sqrt(x)  # 1/sqrt(x) * sqrt(x), up to 2 ulp of rounding
+    assert ratio.max() <= 1.0 + 4 * Q._EPS
+    assert ratio.min() > 1.0 - 5e-6
+
+
+def _bracket(M, D, K):
+    with jax.enable_x64(True):
+        a4 = jnp.asarray(np.linalg.det(M))
+        lo, hi = (np.asarray(x) for x in jax.jit(Q._tolerance_bracket)(M, D, K, a4))
+        base, _ = (np.asarray(x) for x in Q._tolerances(M, D, K, a4))
+    return lo, hi, base
+
+
+def test_tolerance_bracket_encloses_base_and_cap_tightly():
+    """tier1_class's shifts: s_lo <= base and s_hi >= base * cap, within
+    twice the slack, on general matrices, every model's random points, and
+    the edges (no stiffness, so bal = 1; huge and tiny norms)."""
+    rng = np.random.default_rng(32)
+    cases = [_general(rng, 4000), _general(rng, 500, damping=0.0)]
+    cases += [_matrices(name, R.random_params(name, rng, 2000)) for name in MODELS]
+    M, D, K = _general(rng, 300)
+    cases += [(M, D, 0.0 * K), (M, D, 1e300 * K), (M, 1e-150 * D, 1e-290 * K), (M, D, 1e-320 * K)]
+    for M, D, K in cases:
+        lo, hi, base = _bracket(M, D, K)
+        cap = base * Q.KAPPA_CAP
+        assert (lo <= base).all() and (hi >= cap).all()
+        assert (lo >= base * (1 - 2 * Q.TOLERANCE_SLACK)).all()
+        assert (hi <= cap * (1 + 2 * Q.TOLERANCE_SLACK)).all()
+
+
+def test_tolerance_bracket_is_nan_where_the_norm_is_not_finite():
+    # infinite or NaN ||A21||: no bracket, so tier 1 leaves the point open (a
+    # subnormal one never reaches it: XLA on the CPU flushes it to zero)
+    M, D, K = _general(np.random.default_rng(33), 2)
+    K = K * np.array([np.inf, np.nan])[:, None, None]
+    lo, hi, _ = _bracket(M, D, K)
+    assert np.isnan(lo).all() and np.isnan(hi).all()
+    with jax.enable_x64(True):
+        code = np.asarray(jax.jit(Q.tier1_class)(M, D, K))
+    assert (code == Q.CLASS_OPEN).all()
+
+
 # ---------------------------------------------------------------------------
 # classification
 # ---------------------------------------------------------------------------

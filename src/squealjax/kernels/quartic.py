@@ -357,6 +357,58 @@ def _tolerances(M, D, K, a4):
     return state.STABILITY_TOLERANCE_FACTOR * _EPS * norm, bal
 
 
+#: Relative slack of :func:`_tolerance_bracket` on each side of ``base``: far
+#: above the error of its ``1/sqrt`` (< 5e-6, see :func:`_rsqrt_below`),
+#: and so tight that the band it adds to tier 1 is negligible (4 more open
+#: points in 2^20 random von Wagner points).
+TOLERANCE_SLACK = 2.0**-12
+#: Initial guess of :func:`_rsqrt_below` from the bits of a float64 (the
+#: 64-bit constant of the fast inverse square root: relative error < 3.5%).
+_RSQRT_MAGIC = 0x5FE6EB50C7B537A9
+_MAX = float(jnp.finfo(jnp.float64).max)
+
+
+def _rsqrt_below(x):
+    """``1 / sqrt(x)`` from below with relative error < 5e-6 (normal, positive,
+    finite ``x`` only), by multiplications alone: a guess from the bits of
+    ``x`` (relative error ``e0`` < 3.5%) and two Newton steps, each of which
+    maps an error ``e`` to ``-(3/2) e^2 - (1/2) e^3`` (never above the root:
+    5e-6 after two steps, and below the slack for any ``e0`` < 9%). The
+    division and square root it replaces are the slowest instructions of
+    tier 1 (one ``1/sqrt`` and two divisions: ~30% of its time, measured).
+    """
+    bits = jax.lax.bitcast_convert_type(x, jnp.int64)
+    y = jax.lax.bitcast_convert_type(jnp.int64(_RSQRT_MAGIC) - (bits >> 1), jnp.float64)
+    for _ in range(2):
+        # (x y) y, not (x / 2) y^2: x / 2 may be subnormal, which XLA flushes to zero
+        y = y * (1.5 - 0.5 * ((x * y) * y))
+    return y
+
+
+def _tolerance_bracket(M, D, K, a4):
+    """``(s_lo, s_hi)`` with ``s_lo <= base`` and ``s_hi >= base * KAPPA_CAP``,
+    each within :data:`TOLERANCE_SLACK` relative (``base`` of
+    :func:`_tolerances`), without its square root and divisions by the
+    balancing factor: ``1 / bal`` comes from :func:`_rsqrt_below` (below
+    ``1 / bal`` by < 5e-6, so the norm too, and the slack covers it). Tier 1
+    classifies with these: stable where ``max Re(lambda) < s_lo``, unstable
+    where ``max Re(lambda) > s_hi``, both implied by the reference's rule as
+    at ``base`` and ``cap`` themselves; only the open band grows, by the
+    slack. ``NaN`` (so: open) where ``||A21||`` is subnormal, infinite or
+    ``NaN``."""
+    k, d = _minv_products(M, D, K, a4)
+    row_k = (jnp.abs(k[0]) + jnp.abs(k[1]), jnp.abs(k[2]) + jnp.abs(k[3]))
+    row_d = (jnp.abs(d[0]) + jnp.abs(d[1]), jnp.abs(d[2]) + jnp.abs(d[3]))
+    n21 = jnp.maximum(*row_k)
+    inv_bal = _rsqrt_below(n21)
+    norm = jnp.maximum(n21 * inv_bal, jnp.maximum(row_k[0] * inv_bal + row_d[0], row_k[1] * inv_bal + row_d[1]))
+    # bal = 1 where A21 = 0, as in _tolerances; elsewhere outside the guess's range: open
+    normal = (n21 >= _TINY) & (n21 <= _MAX)
+    norm = jnp.where(normal, norm, jnp.where(n21 == 0, jnp.maximum(1.0, jnp.maximum(*row_d)), jnp.nan))
+    base = (state.STABILITY_TOLERANCE_FACTOR * _EPS) * norm
+    return base * (1.0 - TOLERANCE_SLACK), base * ((1.0 + TOLERANCE_SLACK) * KAPPA_CAP)
+
+
 def _inputs(M, D, K, tie=False):
     """float64 ``M, D, K``, staged: a model's matrix builder (divisions, stacking)
     would otherwise be fused into, and recomputed by, every consumer."""
@@ -947,11 +999,13 @@ def tier1_class(M, D, K):
     :func:`hurwitz_indicator`).
 
     The test of :func:`hurwitz_test` without its continuous value (whose
-    divisions XLA then drops) and with the coarser rounding bound of ``H3``
-    (:func:`_shifted_decision`): it decides a subset of :func:`hurwitz_test`'s
-    points, the same ones on random points of every built-in model (measured
-    on 2^17 each), and tier 1 runs ~5% faster (von Wagner, one core: 8.9e7 ->
-    9.3-9.5e7 points/s). On unstaged inputs: for von Wagner's model one fused
+    divisions XLA then drops), with the coarser rounding bound of ``H3``
+    (:func:`_shifted_decision`; ~5% faster) and at the shifts of
+    :func:`_tolerance_bracket` instead of ``base`` and ``cap`` (no square
+    root, no division by the balancing factor: ~30% faster, von Wagner on
+    one core). It decides as :func:`hurwitz_test` does on random points of
+    every built-in model but for a handful left open (4 in 2^20 of von
+    Wagner's), and never the other way round from it. On unstaged inputs: for von Wagner's model one fused
     loop from the parameters to the code, with the model's matrices given as
     entries (:meth:`squealjax.models.Model.entries`).
 
@@ -959,9 +1013,9 @@ def tier1_class(M, D, K):
         M, D, K: arrays ``(..., 2, 2)`` or tuples of their four entries.
     """
     a, sums = _coefficients_and_sums(M, D, K)
-    base, _ = _tolerances(M, D, K, a[0])
-    stable, _ = _shifted_decision(a, sums, base)
-    _, unstable = _shifted_decision(a, sums, base * KAPPA_CAP)
+    s_lo, s_hi = _tolerance_bracket(M, D, K, a[0])
+    stable, _ = _shifted_decision(a, sums, s_lo)
+    _, unstable = _shifted_decision(a, sums, s_hi)
     code = jnp.where(stable, CLASS_STABLE, jnp.where(unstable, CLASS_UNSTABLE, CLASS_OPEN))
     return code.astype(jnp.int8)
 
