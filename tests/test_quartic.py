@@ -183,10 +183,14 @@ def test_tolerance_bracket_encloses_base_and_cap_tightly():
 
 
 def test_tolerance_bracket_is_nan_where_the_norm_is_not_finite():
-    # infinite or NaN ||A21||: no bracket, so tier 1 leaves the point open (a
-    # subnormal one never reaches it: XLA on the CPU flushes it to zero)
-    M, D, K = _general(np.random.default_rng(33), 2)
-    K = K * np.array([np.inf, np.nan])[:, None, None]
+    # ||A21|| infinite (an overflowing M^-1 K, no NaN on the way) or NaN (an
+    # infinite K of mixed signs): no bracket, so tier 1 leaves the point open
+    M, D, K = _general(np.random.default_rng(33), 3)
+    M[0], K[0] = 0.5 * np.eye(2), np.full((2, 2), 1e308)
+    K[1:] = K[1:] * np.array([np.inf, np.nan])[:, None, None]
+    with jax.enable_x64(True):
+        k, _ = Q._minv_products(M, D, K, jnp.asarray(np.linalg.det(M)))
+    assert np.isinf(np.asarray(k[0])[0])  # the overflow case is what it says
     lo, hi, _ = _bracket(M, D, K)
     assert np.isnan(lo).all() and np.isnan(hi).all()
     with jax.enable_x64(True):

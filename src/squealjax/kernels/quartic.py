@@ -70,7 +70,10 @@ factorisation's residual is not at rounding level.
 Tier 3, the reference itself (LAPACK ``geev`` on the state matrix).
 
 Classification only (``is_stable``). :func:`tier1_class` is tier 1 without
-its continuous value and with a coarser bound of ``H3``, one fused loop from a model's entries
+its continuous value, with a coarser bound of ``H3``, and at shifts that
+bracket ``base`` and ``cap`` within about 2^-12 (:func:`_tolerance_bracket`: a
+``1/sqrt`` by multiplications instead of a square root and two divisions),
+one fused loop from a model's entries
 (:meth:`squealjax.models.Model.entries`) to an int8 code; on the points it
 leaves open, :func:`tier1b_class` decides the lightly unstable ones (growth
 rate above ``1.5 * base * kappa_hat``, ``kappa_hat`` the condition number
@@ -358,25 +361,28 @@ def _tolerances(M, D, K, a4):
 
 
 #: Relative slack of :func:`_tolerance_bracket` on each side of ``base``: far
-#: above the error of its ``1/sqrt`` (< 5e-6, see :func:`_rsqrt_below`),
+#: above the error of its ``1/sqrt`` (< 4.6e-6, see :func:`_rsqrt_below`),
 #: and so tight that the band it adds to tier 1 is negligible (4 more open
 #: points in 2^20 random von Wagner points).
 TOLERANCE_SLACK = 2.0**-12
 #: Initial guess of :func:`_rsqrt_below` from the bits of a float64 (the
-#: 64-bit constant of the fast inverse square root: relative error < 3.5%).
+#: 64-bit constant of the fast inverse square root: relative error < 3.44%).
 _RSQRT_MAGIC = 0x5FE6EB50C7B537A9
 _MAX = float(jnp.finfo(jnp.float64).max)
 
 
 def _rsqrt_below(x):
-    """``1 / sqrt(x)`` from below with relative error < 5e-6 (normal, positive,
-    finite ``x`` only), by multiplications alone: a guess from the bits of
-    ``x`` (relative error ``e0`` < 3.5%) and two Newton steps, each of which
-    maps an error ``e`` to ``-(3/2) e^2 - (1/2) e^3`` (never above the root:
-    5e-6 after two steps, and below the slack for any ``e0`` < 9%). The
-    division and square root it replaces are the slowest instructions of
-    tier 1 (one ``1/sqrt`` and two divisions: ~30% of its time, measured).
+    """``1 / sqrt(x)`` for normal, positive, finite float64 ``x``, below it by
+    less than 5e-6 relative and above it by at most ~2 ulp (rounding), by
+    multiplications alone: a guess from the bits of ``x`` (relative error
+    ``e0`` within +-3.44%, the same in every other binade) and two Newton
+    steps, each of which maps an error ``e`` to ``-e^2 (3 + e) / 2`` (never
+    above the root: 4.6e-6 after two steps, and below
+    :data:`TOLERANCE_SLACK` for any ``|e0|`` < 9%). The square root and two
+    divisions it replaces were ~20% of tier 1's time (+25% points/s,
+    measured on von Wagner's model on one core).
     """
+    x = jnp.asarray(x, jnp.float64)
     bits = jax.lax.bitcast_convert_type(x, jnp.int64)
     y = jax.lax.bitcast_convert_type(jnp.int64(_RSQRT_MAGIC) - (bits >> 1), jnp.float64)
     for _ in range(2):
@@ -387,24 +393,26 @@ def _rsqrt_below(x):
 
 def _tolerance_bracket(M, D, K, a4):
     """``(s_lo, s_hi)`` with ``s_lo <= base`` and ``s_hi >= base * KAPPA_CAP``,
-    each within :data:`TOLERANCE_SLACK` relative (``base`` of
-    :func:`_tolerances`), without its square root and divisions by the
-    balancing factor: ``1 / bal`` comes from :func:`_rsqrt_below` (below
-    ``1 / bal`` by < 5e-6, so the norm too, and the slack covers it). Tier 1
-    classifies with these: stable where ``max Re(lambda) < s_lo``, unstable
-    where ``max Re(lambda) > s_hi``, both implied by the reference's rule as
-    at ``base`` and ``cap`` themselves; only the open band grows, by the
-    slack. ``NaN`` (so: open) where ``||A21||`` is subnormal, infinite or
-    ``NaN``."""
+    each within about :data:`TOLERANCE_SLACK` (``2^-12 + 5e-6``) relative
+    (``base`` of :func:`_tolerances`), without its square root and divisions
+    by the balancing factor: ``1 / bal`` comes from :func:`_rsqrt_below`
+    (below ``1 / bal`` by < 5e-6, so the norm too, and the slack covers it).
+    Tier 1 classifies with these: stable where ``max Re(lambda) < s_lo``,
+    unstable where ``max Re(lambda) > s_hi``, both implied by the reference's
+    rule as at ``base`` and ``cap`` themselves; only the open band grows, by
+    the slack. ``NaN`` (so: open) where ``||A21||`` is infinite or ``NaN``;
+    a subnormal one is scaled by ``2^128`` first (XLA on the CPU flushes it
+    to zero anyway, and so does :func:`_tolerances`)."""
     k, d = _minv_products(M, D, K, a4)
     row_k = (jnp.abs(k[0]) + jnp.abs(k[1]), jnp.abs(k[2]) + jnp.abs(k[3]))
     row_d = (jnp.abs(d[0]) + jnp.abs(d[1]), jnp.abs(d[2]) + jnp.abs(d[3]))
     n21 = jnp.maximum(*row_k)
-    inv_bal = _rsqrt_below(n21)
+    tiny = n21 < _TINY
+    inv_bal = _rsqrt_below(jnp.where(tiny, n21 * 2.0**128, n21)) * jnp.where(tiny, 2.0**64, 1.0)
     norm = jnp.maximum(n21 * inv_bal, jnp.maximum(row_k[0] * inv_bal + row_d[0], row_k[1] * inv_bal + row_d[1]))
-    # bal = 1 where A21 = 0, as in _tolerances; elsewhere outside the guess's range: open
-    normal = (n21 >= _TINY) & (n21 <= _MAX)
-    norm = jnp.where(normal, norm, jnp.where(n21 == 0, jnp.maximum(1.0, jnp.maximum(*row_d)), jnp.nan))
+    # bal = 1 where A21 = 0, as in _tolerances; no bracket where the norm is not finite
+    usable = (n21 > 0) & (n21 <= _MAX)
+    norm = jnp.where(usable, norm, jnp.where(n21 == 0, jnp.maximum(1.0, jnp.maximum(*row_d)), jnp.nan))
     base = (state.STABILITY_TOLERANCE_FACTOR * _EPS) * norm
     return base * (1.0 - TOLERANCE_SLACK), base * ((1.0 + TOLERANCE_SLACK) * KAPPA_CAP)
 
@@ -1002,10 +1010,11 @@ def tier1_class(M, D, K):
     divisions XLA then drops), with the coarser rounding bound of ``H3``
     (:func:`_shifted_decision`; ~5% faster) and at the shifts of
     :func:`_tolerance_bracket` instead of ``base`` and ``cap`` (no square
-    root, no division by the balancing factor: ~30% faster, von Wagner on
-    one core). It decides as :func:`hurwitz_test` does on random points of
-    every built-in model but for a handful left open (4 in 2^20 of von
-    Wagner's), and never the other way round from it. On unstaged inputs: for von Wagner's model one fused
+    root, no division by the balancing factor: +25% points/s, von Wagner on
+    one core). Measured on random points of every built-in model, it
+    decides as :func:`hurwitz_test` does but for a handful it leaves open (4
+    in 2^20 of von Wagner's), and it never decides the other way (both
+    decisions are implied by the reference's rule). On unstaged inputs: for von Wagner's model one fused
     loop from the parameters to the code, with the model's matrices given as
     entries (:meth:`squealjax.models.Model.entries`).
 
