@@ -342,6 +342,16 @@ def _minv_products(M, D, K, a4):
     return mul(K), mul(D)
 
 
+def _state_rows(M, D, K, a4):
+    """``(row_k, row_d, n21)``: the row abs-sums of ``A21 = -M^-1 K`` and
+    ``A22 = -M^-1 D`` and ``n21 = ||A21||_inf``, shared by :func:`_tolerances`
+    and :func:`_tolerance_bracket`."""
+    k, d = _minv_products(M, D, K, a4)
+    row_k = (jnp.abs(k[0]) + jnp.abs(k[1]), jnp.abs(k[2]) + jnp.abs(k[3]))
+    row_d = (jnp.abs(d[0]) + jnp.abs(d[1]), jnp.abs(d[2]) + jnp.abs(d[3]))
+    return row_k, row_d, jnp.maximum(*row_k)
+
+
 def _tolerances(M, D, K, a4):
     """``(base, bal)``: the reference's base tolerance
     :func:`squealjax.kernels.state.stability_tolerance` of the state matrix and
@@ -350,10 +360,7 @@ def _tolerances(M, D, K, a4):
     ``A22 = -M^-1 D``; the balanced matrix has rows ``bal`` and
     ``|A21|_i / bal + |A22|_i``). ``tests/test_quartic.py`` pins it to the
     reference, which it must follow."""
-    k, d = _minv_products(M, D, K, a4)
-    row_k = (jnp.abs(k[0]) + jnp.abs(k[1]), jnp.abs(k[2]) + jnp.abs(k[3]))
-    row_d = (jnp.abs(d[0]) + jnp.abs(d[1]), jnp.abs(d[2]) + jnp.abs(d[3]))
-    n21 = jnp.maximum(*row_k)
+    row_k, row_d, n21 = _state_rows(M, D, K, a4)
     ok = n21 > 0
     bal = jnp.where(ok, jnp.sqrt(jnp.where(ok, n21, 1.0)), 1.0)
     norm = jnp.maximum(bal, jnp.maximum(row_k[0] / bal + row_d[0], row_k[1] / bal + row_d[1]))
@@ -373,7 +380,7 @@ _MAX = float(jnp.finfo(jnp.float64).max)
 
 def _rsqrt_below(x):
     """``1 / sqrt(x)`` for normal, positive, finite float64 ``x``, below it by
-    less than 5e-6 relative and above it by at most ~2 ulp (rounding), by
+    less than 4.6e-6 relative and above it by at most ~2 ulp (rounding), by
     multiplications alone: a guess from the bits of ``x`` (relative error
     ``e0`` within +-3.44%, the same in every other binade) and two Newton
     steps, each of which maps an error ``e`` to ``-e^2 (3 + e) / 2`` (never
@@ -403,10 +410,7 @@ def _tolerance_bracket(M, D, K, a4):
     the slack. ``NaN`` (so: open) where ``||A21||`` is infinite or ``NaN``;
     a subnormal one is scaled by ``2^128`` first (XLA on the CPU flushes it
     to zero anyway, and so does :func:`_tolerances`)."""
-    k, d = _minv_products(M, D, K, a4)
-    row_k = (jnp.abs(k[0]) + jnp.abs(k[1]), jnp.abs(k[2]) + jnp.abs(k[3]))
-    row_d = (jnp.abs(d[0]) + jnp.abs(d[1]), jnp.abs(d[2]) + jnp.abs(d[3]))
-    n21 = jnp.maximum(*row_k)
+    row_k, row_d, n21 = _state_rows(M, D, K, a4)
     tiny = n21 < _TINY
     inv_bal = _rsqrt_below(jnp.where(tiny, n21 * 2.0**128, n21)) * jnp.where(tiny, 2.0**64, 1.0)
     norm = jnp.maximum(n21 * inv_bal, jnp.maximum(row_k[0] * inv_bal + row_d[0], row_k[1] * inv_bal + row_d[1]))
