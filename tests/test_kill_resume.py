@@ -36,19 +36,50 @@ def _cli(*args):
     return [sys.executable, "-m", "squealjax.cli", *args]
 
 
-def _wait_for_partial(path, proc, timeout=240.0):
-    """Poll the file until some, but not all, chunks are done."""
+#: Runs the command line as a terminal's foreground process has Ctrl-C:
+#: SIGINT neither blocked nor ignored, then exec (same pid). Both are
+#: inherited through fork and exec, and a test process can have them from
+#: something else the suite ran (the ctrl-c case failed twice in full runs,
+#: never alone, with the sweep running to its end: rc 0); Python turns
+#: SIGINT into KeyboardInterrupt only where it starts with the default.
+_AS_IN_A_TERMINAL = (
+    "import os, signal, sys; signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT}); "
+    "signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    "os.execv(sys.executable, [sys.executable, '-m', 'squealjax.cli', *sys.argv[1:]])"
+)
+
+
+def _foreground_cli(*args):
+    return [sys.executable, "-c", _AS_IN_A_TERMINAL, *args]
+
+
+def _signal_state(pid):
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return " ".join(line.strip() for line in f if line.startswith(("SigBlk", "SigIgn", "SigCgt")))
+    except OSError:
+        return "?"
+
+
+def _stop_when_partial(path, proc, timeout=240.0):
+    """Poll the file until some, but not all, chunks are done, and return with
+    the sweep stopped (SIGSTOP) there: after compiling, the whole sweep takes
+    about as long as reading the file, so a running sweep could finish between
+    the check and the signal. Returns the fraction done and the child's signal
+    masks (for the message should the Ctrl-C go unheard)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if proc.poll() is not None:
             pytest.fail(f"sweep ended before it could be interrupted (rc={proc.returncode})")
         if path.exists():
+            os.kill(proc.pid, signal.SIGSTOP)
             try:
                 frac = load(path).done.mean()
             except Exception:  # the file is being created
                 frac = 0.0
             if 0.05 < frac < 0.7:
-                return frac
+                return frac, _signal_state(proc.pid)
+            os.kill(proc.pid, signal.SIGCONT)
         time.sleep(0.05)
     pytest.fail("sweep made no progress")
 
@@ -66,13 +97,14 @@ def test_interrupted_sweep_resumes_identically(tmp_path, reference, sig):
     spec_path = tmp_path / "spec.toml"
     spec_path.write_text(SPEC)
     out = tmp_path / "out.h5"
-    proc = subprocess.Popen(_cli("sweep", str(spec_path), "-o", str(out), "--quiet"),
+    proc = subprocess.Popen(_foreground_cli("sweep", str(spec_path), "-o", str(out), "--quiet"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_for_partial(out, proc)
-    os.kill(proc.pid, sig)
+    frac, state = _stop_when_partial(out, proc)
+    os.kill(proc.pid, sig)  # delivered (SIGINT: handled) once it runs again
+    os.kill(proc.pid, signal.SIGCONT)
     _, err = proc.communicate(timeout=60)
     if sig == signal.SIGINT:
-        assert proc.returncode == 130, err
+        assert proc.returncode == 130, (err, f"stopped at {frac:.0%} done; child's signals: {state}")
         assert "--resume" in err
     else:
         assert proc.returncode == -signal.SIGKILL
