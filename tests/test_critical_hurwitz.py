@@ -156,7 +156,7 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
         return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
 
     monkeypatch.setattr(critical_hurwitz, "ITP_STEPS", 3)
-    batching.compiled.cache_clear()  # ITP_STEPS is read when the kernel is traced
+    batching.clear_caches()  # ITP_STEPS is read when the kernel is traced
     try:
         _, status, _, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p)
         crossing = status == sj.Status.CROSSING
@@ -166,7 +166,7 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
         monkeypatch.setattr(batching, "evaluate", counting)
         two_pass = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     finally:
-        batching.compiled.cache_clear()
+        batching.clear_caches()
     # the slow points went to the long kernel, and none of them on to the reference search
     assert handed["critical_point_hurwitz_long"] == slow
     assert handed.get("_critical_point", 0) == int((fallback == critical_hurwitz.FALLBACK_REFERENCE).sum())

@@ -107,25 +107,50 @@ def test_single_chunk_stays_on_the_first_device(monkeypatch):
     assert used == [jax.devices()[0]]
 
 
-def test_one_chunk_of_many_points_is_shared_out(monkeypatch):
+SHARED_OUT = textwrap.dedent(
+    """
+    import json, numpy as np, jax
+    import squealjax as sj
+    from squealjax.devices import compute_devices
     from squealjax.kernels import batching
-
-    if len(compute_devices()) < 2:
-        pytest.skip("one CPU device in this process")
-    used = []
-    dispatch = batching.dispatch_chunk
-
+    used, dispatch = [], batching.dispatch_chunk
     def recording(fn, batch, n, fixed, device=None):
-        used.append((device, n))
+        used.append((str(device), n))
         return dispatch(fn, batch, n, fixed, device)
-
-    monkeypatch.setattr(batching, "dispatch_chunk", recording)
+    batching.dispatch_chunk = recording
     n = batching.SPLIT_MIN + 100  # fits one stability chunk (65536 points)
     k = np.linspace(1e6, 1e7, n)
     stable = sj.is_stable("vonwagner", k=k)
-    assert {d for d, _ in used} == set(compute_devices()) and sum(m for _, m in used) == n
-    monkeypatch.setattr(batching, "dispatch_chunk", dispatch)
-    np.testing.assert_array_equal(stable, sj.Options(method="eigenvalues").is_stable("vonwagner", k=k))
+    batching.dispatch_chunk = dispatch
+    same = bool((stable == sj.Options(method="eigenvalues").is_stable("vonwagner", k=k)).all())
+    print(json.dumps({"devices": [str(d) for d in compute_devices()], "used": used, "n": n, "same": same}))
+    """
+)
+
+
+def test_one_chunk_of_many_points_is_shared_out():
+    # in a process of two devices (the tests' own processes have one each, see conftest.py)
+    proc = subprocess.run([sys.executable, "-c", SHARED_OUT], env={**os.environ, ENV: "2"}, capture_output=True,
+                          text=True, check=False, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(out["devices"]) == 2
+    assert {d for d, _ in out["used"]} == set(out["devices"]) and sum(m for _, m in out["used"]) == out["n"]
+    assert out["same"]
+
+
+def test_every_device_jits_the_same_function():
+    # JAX's trace cache is keyed on the Python function: one function for all
+    # devices is one trace of a kernel (the critical search's is seconds), not one per device
+    from squealjax.kernels import batching, quartic
+
+    mdl = sj.model("vonwagner")
+    names, fixed = ("k", "mu"), ("d",)
+    pinned = batching.compiled(quartic.hurwitz_class, mdl, names=names, fixed_names=fixed, device=jax.devices()[0])
+    free = batching.compiled(quartic.hurwitz_class, mdl, names=names, fixed_names=fixed)
+    assert pinned is not free and pinned.__wrapped__ is free.__wrapped__
+    other = batching.compiled(quartic.hurwitz_class, mdl, names=("k",), fixed_names=fixed)
+    assert other.__wrapped__ is not free.__wrapped__
 
 
 def test_pinned_to_one_core_gives_one_device(tmp_path):

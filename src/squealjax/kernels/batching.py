@@ -61,14 +61,30 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None,
     varying parameters and five scalars). ``device``: the jit is pinned to it (its numpy
     arguments then go straight there, in JAX's C++ dispatch: ~20 us for a
     chunk of six parameters, against ~140 us for ``device_put`` of them).
+    The jits of every device wrap one and the same Python function
+    (:func:`_chunk_function`), so JAX traces a kernel once for all devices
+    (its trace cache is keyed on the function): only XLA's compilation is
+    repeated per device.
     """
+    options = compiler_options() or None  # 512-bit vectors where they help (squealjax.devices)
+    run = _chunk_function(point_fn, *static, names=names, fixed_names=fixed_names)
+    if device is None:
+        return jax.jit(run, compiler_options=options)
+    pinned = jax.sharding.SingleDeviceSharding(device)
+    return jax.jit(run, in_shardings=pinned, out_shardings=pinned, compiler_options=options)
+
+
+@functools.lru_cache(maxsize=256)
+def _chunk_function(point_fn: Callable, *static, names: tuple[str, ...] | None,
+                    fixed_names: tuple[str, ...] | None) -> Callable:
+    """The Python function :func:`compiled` jits (see there), one per kernel
+    and layout whatever the device."""
 
     def per_point(varying, fixed):
         return point_fn(*static, {**fixed, **varying})
 
-    options = compiler_options() or None  # 512-bit vectors where they help (squealjax.devices)
     if names is None:
-        return jax.jit(jax.vmap(per_point, in_axes=(0, None)), compiler_options=options)
+        return jax.vmap(per_point, in_axes=(0, None))
 
     def run(arrays, offsets, fixed):
         width = arrays[0].shape[0] - HEAD
@@ -78,10 +94,16 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None,
             fixed = {name: fixed[i] for i, name in enumerate(fixed_names)}
         return jax.vmap(per_point, in_axes=(0, None))(columns, fixed)
 
-    if device is None:
-        return jax.jit(run, compiler_options=options)
-    pinned = jax.sharding.SingleDeviceSharding(device)
-    return jax.jit(run, in_shardings=pinned, out_shardings=pinned, compiler_options=options)
+    return run
+
+
+def clear_caches() -> None:
+    """Forget every kernel :func:`compiled` made, and its trace: the next
+    call traces afresh (a module constant read at trace time, changed by a
+    test, then takes effect; clearing :func:`compiled` alone would not, JAX
+    would reuse the trace of the same :func:`_chunk_function`)."""
+    compiled.cache_clear()
+    _chunk_function.cache_clear()
 
 
 #: Compiled chunk lengths are multiples of this (AVX-512's doubles per
