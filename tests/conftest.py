@@ -1,10 +1,27 @@
-"""Test-session setup: the command line switches JAX's persistent compilation
-cache on (``squealjax.compilation_cache``); tests that call it in process must
-not write to the user's ``~/.cache``, so the cache is off here unless a test
-turns it on for a subprocess of its own (``tests/test_compilation_cache.py``)."""
+"""Test-session setup.
+
+One JAX CPU device per test process. The suite runs in two processes
+(``-n 2``) on two cores, so each gets one device (``SQUEALJAX_CPU_DEVICES=1``,
+inherited by the subprocesses tests start, unless a test sets its own): with
+squealjax's default of one device per core, every kernel of more than one
+chunk would be compiled once more for the second device, more compiling for
+the same answers (one and two devices give identical results bit for bit:
+``tests/test_devices.py`` checks that, and everything else about several
+devices, in processes of its own).
+
+No persistent compilation cache. The command line switches JAX's on
+(``squealjax.compilation_cache``); tests that call it in process must not
+write to the user's ``~/.cache``, so the cache is off here unless a test
+turns it on for a subprocess of its own (``tests/test_compilation_cache.py``).
+(A cache shared by the whole session was tried: 41 minutes against 43 on a
+slow 2-core machine, within its noise, as the cache saves XLA's compiling
+but not JAX's tracing, and one worker crashed inside JAX's cache write.)
+"""
 
 import os
 
-from squealjax.compilation_cache import CACHE_ENV
+os.environ.setdefault("SQUEALJAX_CPU_DEVICES", "1")  # before squealjax starts JAX's backends
+
+from squealjax.compilation_cache import CACHE_ENV  # noqa: E402
 
 os.environ[CACHE_ENV] = "off"
