@@ -1,4 +1,5 @@
-"""The benchmark suite, run from a checkout: writes benchmarks/results/latest.json.
+"""The benchmark suite, run from a checkout: writes benchmarks/results/latest.json
+and its tables as Markdown, benchmarks/results/latest.md.
 
     .venv/bin/python benchmarks/bench.py [--points N] [options]
 
@@ -12,4 +13,8 @@ from pathlib import Path
 from squealjax.benchmark import main
 
 if __name__ == "__main__":
-    sys.exit(main(default_out=str(Path(__file__).resolve().parent / "results" / "latest.json")))
+    results = Path(__file__).resolve().parent / "results"
+    argv = sys.argv[1:]
+    if "--markdown" not in argv and "--render" not in argv:
+        argv += ["--markdown", str(results / "latest.md")]
+    sys.exit(main(argv, default_out=str(results / "latest.json")))

@@ -131,12 +131,16 @@ def test_optimize_command(tmp_path):
 
 def test_bench_command_writes_every_row(tmp_path):
     # a tiny run: the rows exist, accuracy is checked against LAPACK, nothing about speed
-    out = tmp_path / "bench.json"
+    out, md = tmp_path / "bench.json", tmp_path / "bench.md"
     res = invoke("bench", "--points", "4096", "--critical-points", "256", "--sweep-points", "1024",
-                 "--reps", "1", "--no-experiments", "--out", str(out))
+                 "--reps", "1", "--no-experiments", "--out", str(out), "--markdown", str(md))
     assert res.exit_code == 0, res.output
     data = json.loads(out.read_text())
     rows = {r["row"]: r for r in data["rows"]}
+    # the Markdown tables are the JSON's numbers: one line a row, its rate first
+    table = {cells[0]: cells[1] for cells in (line.strip("| ").split(" | ") for line in md.read_text().splitlines())
+             if len(cells) > 1}
+    assert all(table[name] == format(r["points_per_s"], ".3g") for name, r in rows.items())
     assert data["machine"]["cores"] >= 1
     for name in ("numpy.linalg.eigvals (stacked 4x4)", "jax.jit(jax.vmap(jnp.linalg.eigvals))",
                  "squealjax critical Omega (auto)", "numpy bisection baseline (critical Omega)"):
@@ -161,6 +165,20 @@ def test_bench_worker_measures_the_api_and_the_kernels_alone():
     assert all(rate > 0 for rate in out["kernels_alone"].values())
     alone = benchmark.kernel_alone("critical", benchmark.make_points(300, omega=False), 1)
     assert alone["points"] == alone["chunk"] == 300 and alone["points_per_s"] > 0
+
+
+def test_bench_renders_a_result_file_and_rejects_what_is_not_one(tmp_path, capsys):
+    from squealjax import benchmark
+
+    latest = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "latest.json"
+    assert benchmark.main(["--render", str(latest)]) == 0  # the committed results, every table
+    text = capsys.readouterr().out
+    assert "| configuration |" in text and "ceiling" in text and "cache warm" in text
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"rows": []}')
+    with pytest.raises(SystemExit) as exc:
+        benchmark.main(["--render", str(bad)])
+    assert exc.value.code == 2 and "not a benchmark result file" in capsys.readouterr().err
 
 
 def test_bench_rejects_sizes_below_its_minimum():

@@ -560,9 +560,7 @@ def print_table(result: dict) -> None:
     if result.get("ceiling"):
         print(f"\nceiling here: {result['ceiling']['cores']} cores x the kernel alone on one pinned core "
               "(no API overhead, perfect scaling):")
-        for kind, rate in result["ceiling"].items():
-            if kind == "cores":
-                continue
+        for kind, rate in result["ceiling"]["points_per_s"].items():
             print(f"  {kind:12s} {rate:10.3g} points/s  ({KERNELS_ALONE[kind]})")
     if result.get("cache_experiment"):
         print("\npersistent compilation cache (first call: compile + run, fresh process each):")
@@ -570,6 +568,57 @@ def print_table(result: dict) -> None:
             print(f"  {label:12s} " + ", ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}"
                                               for k, v in r.items()))
     print("\ntargets: " + "; ".join(f"{k}: {v}" for k, v in TARGETS.items()))
+
+
+def _md_row(cells) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def markdown(result: dict) -> str:
+    """``result`` (as :func:`main` writes it to JSON) as the Markdown tables
+    ``benchmarks/README.md`` quotes: the machine, every row, the cores
+    experiment with the ceiling, the compilation cache. Generated, so the
+    quoted numbers are always one run's, never copied by hand."""
+    info = result["machine"]
+    lines = [f"{info['cpu']}, {info['cores']} cores; jax {info['jax']}, numpy {info['numpy']}; "
+             f"{result['args']['points']} points (stability, eigenvalues), "
+             f"{result['args']['critical_points']} (critical); {result.get('time', '')}", ""]
+    lines += [_md_row(["row", "points/s", "x numpy eigvals", "x vmap eigvals", "x numpy bisection",
+                       "compile s", "RSS MB", "accuracy"]), _md_row(["---"] * 8)]
+    for r in result["rows"]:
+        if "skipped" in r:
+            lines.append(_md_row([r["row"], f"skipped: {r['skipped']}"] + [""] * 6))
+            continue
+        acc = ", ".join(f"{k}={v:.2g}" if isinstance(v, float) else f"{k}={v}"
+                        for k, v in (r.get("accuracy") or {}).items())
+        lines.append(_md_row([r["row"], fmt(r["points_per_s"]),
+                              *("" if r.get(k) is None else fmt(r[k])
+                                for k in ("x_numpy_eigvals", "x_vmap_eigvals", "x_numpy_bisection")),
+                              fmt(r.get("compile_s"), ".2f"), f"{r['peak_rss_mb']:.0f}", acc]))
+    if result.get("cores_experiment"):
+        kernels = ("is_stable", "eigenvalues", "critical")
+        one = next((r for r in result["cores_experiment"] if r["config"] == "one-core" and "error" not in r), None)
+        lines += ["", "Public API, steady-state points/s, a fresh process each "
+                  "(in brackets: against the one-core configuration):", "",
+                  _md_row(["configuration", "devices", *kernels]), _md_row(["---"] * 5)]
+        for r in result["cores_experiment"]:
+            if "error" in r:
+                lines.append(_md_row([r["config"], "failed: " + " ".join(r["error"]), "", "", ""]))
+                continue
+            cells = [fmt(r[k]["points_per_s"]) + ("" if one is None or r is one else
+                                                  f" ({r[k]['points_per_s'] / one[k]['points_per_s']:.2f}x)")
+                     for k in kernels]
+            lines.append(_md_row([r["config"], r["devices"], *cells]))
+        if result.get("ceiling"):
+            rates = result["ceiling"]["points_per_s"]
+            lines.append(_md_row([f"ceiling: the kernel alone on the pinned core, x {result['ceiling']['cores']}",
+                                  "", *(fmt(rates[kind]) for kind in ("stability", "eigenvalues", "critical"))]))
+    if result.get("cache_experiment"):
+        lines += ["", "First call (compile + run) in a fresh process, s:", "",
+                  _md_row(["", "is_stable", "critical"]), _md_row(["---"] * 3)]
+        for label, r in result["cache_experiment"].items():
+            lines.append(_md_row([label, fmt(r.get("is_stable_first_s"), ".2f"), fmt(r.get("critical_first_s"), ".2f")]))
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None, default_out: str = "bench.json") -> int:
@@ -583,6 +632,9 @@ def main(argv=None, default_out: str = "bench.json") -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--no-experiments", action="store_true", help="skip the cores and cache experiments")
     ap.add_argument("--out", default=default_out, help="JSON file to write (default: %(default)s)")
+    ap.add_argument("--markdown", metavar="PATH", help="also write the tables as Markdown to PATH")
+    ap.add_argument("--render", metavar="JSON", help="print the Markdown tables of an earlier run's JSON file "
+                    "and exit (runs nothing)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--cache-worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -592,6 +644,12 @@ def main(argv=None, default_out: str = "bench.json") -> int:
         return 0
     if args.cache_worker:
         print(json.dumps(cache_worker()))
+        return 0
+    if args.render:
+        try:
+            print(markdown(json.loads(Path(args.render).read_text())), end="")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            ap.error(f"--render {args.render}: not a benchmark result file ({type(exc).__name__}: {exc})")
         return 0
 
     import jax
@@ -628,7 +686,8 @@ def main(argv=None, default_out: str = "bench.json") -> int:
 
             cores = usable_cores()
             result["ceiling"] = {"cores": cores,
-                                 **{kind: cores * rate for kind, rate in ok["one-core"]["kernels_alone"].items()}}
+                                 "points_per_s": {kind: cores * rate
+                                                  for kind, rate in ok["one-core"]["kernels_alone"].items()}}
         print("  compilation-cache experiment ...", flush=True)
         result["cache_experiment"] = run_cache_experiment()
     print_table(result)
@@ -636,6 +695,10 @@ def main(argv=None, default_out: str = "bench.json") -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2, default=float))
     print(f"\nwritten {out}")
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(result))
+        print(f"written {args.markdown}")
     return 0
 
 

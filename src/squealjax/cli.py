@@ -586,6 +586,8 @@ def bench_command(
                                               help="Also measure 1 vs 2 cores and the compilation cache "
                                                    "(fresh processes).")] = True,
     out: Annotated[Path, typer.Option("--out", help="JSON file for the results.")] = Path("bench.json"),
+    markdown: Annotated[Optional[Path], typer.Option("--markdown", help="Also write the tables as Markdown "
+                                                     "to this file.")] = None,
 ) -> None:
     """Throughput of the kernels against LAPACK baselines on the same random points.
 
@@ -606,6 +608,8 @@ def bench_command(
             "--numpy-critical-points", str(min(1024, critical_points))]
     if not experiments:
         argv.append("--no-experiments")
+    if markdown is not None:
+        argv += ["--markdown", str(markdown)]
     benchmark.main(argv)
 
 
