@@ -17,7 +17,7 @@ import pytest
 import references as R
 import squealjax as sj
 from squealjax import devices
-from squealjax.devices import ENV, compute_devices
+from squealjax.devices import ENV
 from squealjax.sweep import run as sweep_run
 
 # Writes results of several chunks (chunk_size 512 -> 6 chunks) and the
