@@ -14,7 +14,4 @@ from squealjax.benchmark import main
 
 if __name__ == "__main__":
     results = Path(__file__).resolve().parent / "results"
-    argv = sys.argv[1:]
-    if "--markdown" not in argv and "--render" not in argv:
-        argv += ["--markdown", str(results / "latest.md")]
-    sys.exit(main(argv, default_out=str(results / "latest.json")))
+    sys.exit(main(default_out=str(results / "latest.json"), default_markdown=str(results / "latest.md")))

@@ -531,6 +531,12 @@ def fmt(x, spec=".3g"):
     return "-" if x is None else format(x, spec)
 
 
+def accuracy_text(row: dict) -> str:
+    """A row's accuracy entries as ``key=value, ...`` (floats to 2 digits)."""
+    return ", ".join(f"{k}={v:.2g}" if isinstance(v, float) else f"{k}={v}"
+                     for k, v in (row.get("accuracy") or {}).items())
+
+
 def print_table(result: dict) -> None:
     info = result["machine"]
     print()
@@ -541,8 +547,7 @@ def print_table(result: dict) -> None:
         if "skipped" in r:
             print(f"{r['row']:46s} skipped: {r['skipped']}")
             continue
-        acc = r.get("accuracy") or {}
-        acc_s = ", ".join(f"{k}={v:.2g}" if isinstance(v, float) else f"{k}={v}" for k, v in acc.items())
+        acc_s = accuracy_text(r)
         print(f"{r['row']:46s} {r['points_per_s']:10.3g} {fmt(r.get('x_numpy_eigvals')):>8s} "
               f"{fmt(r.get('x_vmap_eigvals')):>8s} {fmt(r.get('x_numpy_bisection')):>8s} "
               f"{fmt(r.get('compile_s'), '.2f'):>9s} {r['peak_rss_mb']:7.0f}  {acc_s}")
@@ -589,8 +594,7 @@ def markdown(result: dict) -> str:
         if "skipped" in r:
             lines.append(_md_row([r["row"], f"skipped: {r['skipped']}"] + [""] * 6))
             continue
-        acc = ", ".join(f"{k}={v:.2g}" if isinstance(v, float) else f"{k}={v}"
-                        for k, v in (r.get("accuracy") or {}).items())
+        acc = accuracy_text(r)
         lines.append(_md_row([r["row"], fmt(r["points_per_s"]),
                               *("" if r.get(k) is None else fmt(r[k])
                                 for k in ("x_numpy_eigvals", "x_vmap_eigvals", "x_numpy_bisection")),
@@ -621,7 +625,7 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None, default_out: str = "bench.json") -> int:
+def main(argv=None, default_out: str = "bench.json", default_markdown: str | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=1 << 20, help="points of the stability/eigenvalue rows")
     ap.add_argument("--critical-points", type=int, default=1 << 20,
@@ -632,7 +636,8 @@ def main(argv=None, default_out: str = "bench.json") -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--no-experiments", action="store_true", help="skip the cores and cache experiments")
     ap.add_argument("--out", default=default_out, help="JSON file to write (default: %(default)s)")
-    ap.add_argument("--markdown", metavar="PATH", help="also write the tables as Markdown to PATH")
+    ap.add_argument("--markdown", metavar="PATH", default=default_markdown,
+                    help="also write the tables as Markdown to PATH (default: %(default)s)")
     ap.add_argument("--render", metavar="JSON", help="print the Markdown tables of an earlier run's JSON file "
                     "and exit (runs nothing)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
