@@ -266,6 +266,25 @@ def test_classification_next_to_the_vonwagner_boundary():
     )
 
 
+def test_tier2_hands_on_a_margin_within_its_rounding():
+    """A von Wagner point 1.3e-12 relative above its critical speed (from the
+    near-boundary test's draw): the top pair's growth rate equals its
+    tolerance to 5.6e-14 1/s by tier 2 and is 3.9e-13 below it by LAPACK,
+    both within tier 2's error bound of 3e-11 (LAPACK on an AMD EPYC gave
+    the stable sign, tier 2 had decided unstable). Tier 2 must not decide
+    a sign it does not know: the point goes to tier 3, and the indicator
+    then agrees with the reference wherever it runs."""
+    p = dict(h=0.018385091991818474, r=0.14746901822672187, Theta=0.1346085955857811,
+             Phi=0.22528091549180207, k_t=36513778.623782404, d_t=0.03472973434968177, k=8749652.303986046,
+             d=3.016476424327028, N0=850.144821827073, mu=0.18672779026902273, Omega=129.29072818371395)
+    M, D, K = _matrices("vonwagner", {k: np.array([v]) for k, v in p.items()})
+    value, reliable = Q.root_margin(M[0], D[0], K[0])
+    assert abs(float(value)) < 1e-3 and not bool(reliable)
+    assert int(Q.tiers(M[0], D[0], K[0])) == 3
+    fast, ref, _ = _agreement(M, D, K)
+    assert np.array_equal(fast, ref)
+
+
 def test_indicator_per_point_and_nested_vmap_agree():
     rng = np.random.default_rng(22)
     M, D, K = _matrices("vonwagner", R.random_params("vonwagner", rng, 64))

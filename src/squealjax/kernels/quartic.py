@@ -64,8 +64,10 @@ nearly coincident modes, as large as the tolerance; the matrix evaluation is
 as accurate as LAPACK). A point is handed on where that root's error bound
 (the determinant's rounding over ``|det'|``) exceeds ``RELIABLE_FRACTION`` of
 its tolerance (near-defective roots, e.g. at Hoffmann's coalescence), where
-another root's real part comes close enough to compete, or where the
-factorisation's residual is not at rounding level.
+the margin is within :data:`SIGN_MARGIN` times that bound of zero (its sign
+not known to tier 2, or not to LAPACK), where another root's real part comes
+close enough to compete, or where the factorisation's residual is not at
+rounding level.
 
 Tier 3, the reference itself (LAPACK ``geev`` on the state matrix).
 
@@ -85,13 +87,16 @@ is below :data:`KAPPA_TRUSTED` and exceeded by 50%.
 
 Agreement. Tier 1 decides exactly the reference's question wherever it
 decides (for the computed M, D, K, up to the rounding bound). Tier 2
-evaluates the same rule from other, equally accurate eigenvalues: it can
-disagree with LAPACK only where the reference margin is within the two
-codes' rounding, about 1e-12 1/s for von Wagner's model (LAPACK's margin
-jitters by that much from one Omega to the next, tier 2's is smooth), where
-neither answer is meaningful. Critical speeds then differ by ~1e-11
-relative, up to ~1e-10 where the growth rate crosses zero very flatly
-(measured on 16384 random points: 99.9% below 3e-11, worst 1.3e-10).
+evaluates the same rule from other, equally accurate eigenvalues, and
+decides only where its margin is farther from zero than its own error bound
+and LAPACK's together (:data:`SIGN_MARGIN`); inside that band (~1e-11 1/s for
+von Wagner's model; LAPACK's margin jitters by ~1e-12 from one Omega to the
+next, tier 2's is smooth) tier 3 decides with LAPACK itself. So tier 2 can
+disagree with the reference only where LAPACK's rounding exceeds the bound.
+Critical speeds of a bisection on this indicator and on LAPACK's differ by
+~1e-11 relative, up to ~1e-10 where the growth rate crosses zero very flatly
+(measured on 16384 random points, before tier 2 handed its band on: 99.9%
+below 3e-11, worst 1.3e-10).
 ``tests/test_quartic.py`` pins identical classification on random and
 near-boundary points of every model.
 
@@ -150,6 +155,13 @@ RELIABLE_FRACTION = 1e-2
 #: Tier 2 hands a point on where the factorisation's relative residual exceeds
 #: this many eps.
 RESIDUAL_LIMIT = 1024.0
+#: Tier 2 decides a point only where its margin exceeds this many times the
+#: top root's error bound: once for its own rounding (below that the sign is
+#: not known), once more for LAPACK's, which the reference rule rounds with
+#: (backward stable too, and no larger: measured 7e-13 1/s against a bound
+#: of 3e-11 at a von Wagner point whose margin tier 2 put at +5.6e-14 and
+#: LAPACK at -3.9e-13 on an AMD EPYC).
+SIGN_MARGIN = 2.0
 #: Cap on ``kappa`` in the reference tolerance (as in :func:`state.stability_margin`).
 KAPPA_CAP = 1.0 / math.sqrt(_EPS)
 #: Points per LAPACK call of the batched tier 3.
@@ -178,6 +190,7 @@ __all__ = [
     "NEWTON_STEPS",
     "RELIABLE_FRACTION",
     "RESIDUAL_LIMIT",
+    "SIGN_MARGIN",
     "hurwitz_class",
     "hurwitz_class_1b",
     "hurwitz_indicator",
@@ -959,6 +972,7 @@ def _tier2(M, D, K, a, base, bal):
     reliable = (
         (residual <= RESIDUAL_LIMIT * _EPS)
         & (err <= RELIABLE_FRACTION * tol)
+        & (jnp.abs(margin) > SIGN_MARGIN * err)
         & (rival - base + RIVAL_SLACK * size < margin - err)
     )
     return margin / base, reliable
