@@ -16,12 +16,25 @@ turns it on for a subprocess of its own (``tests/test_compilation_cache.py``).
 (A cache shared by the whole session was tried: 41 minutes against 43 on a
 slow 2-core machine, within its noise, as the cache saves XLA's compiling
 but not JAX's tracing, and one worker crashed inside JAX's cache write.)
+
+Memory mappings. A test process compiles hundreds of XLA programs, each
+holding a few hundred memory mappings while JAX caches it; at Linux's
+limit (vm.max_map_count, 65530) XLA's compiler crashes the process (seen
+as segfaults in ``backend_compile_and_load`` in full runs). After each test,
+:func:`squealjax.memory_maps.relieve` clears the caches where the process
+holds more than half the limit (squealjax's own kernels check before each
+new one; the tests' own ``jax.jit`` programs do not pass there).
 """
 
 import os
 
 os.environ.setdefault("SQUEALJAX_CPU_DEVICES", "1")  # before squealjax starts JAX's backends
 
+from squealjax import memory_maps  # noqa: E402
 from squealjax.compilation_cache import CACHE_ENV  # noqa: E402
 
 os.environ[CACHE_ENV] = "off"
+
+
+def pytest_runtest_teardown(item, nextitem):
+    memory_maps.relieve(warn=False)

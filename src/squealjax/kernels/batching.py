@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping
 import jax
 import numpy as np
 
+from squealjax import memory_maps
 from squealjax._precision import float64
 from squealjax.devices import IN_FLIGHT_PER_DEVICE, compiler_options, compute_devices
 
@@ -66,6 +67,9 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None,
     (its trace cache is keyed on the function): only XLA's compilation is
     repeated per device.
     """
+    # a new kernel is about to be compiled: make room for its memory mappings
+    # first, as XLA crashes the process at the kernel's limit (squealjax.memory_maps)
+    memory_maps.relieve()
     options = compiler_options() or None  # 512-bit vectors where they help (squealjax.devices)
     run = _chunk_function(point_fn, *static, names=names, fixed_names=fixed_names)
     if device is None:
