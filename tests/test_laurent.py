@@ -158,6 +158,17 @@ def test_builders_beyond_laurent_arithmetic_give_none():
     assert own.laurent_entries({"m": 1.0}, "k") is None
 
 
+def _eager_vmap(fn):
+    """``vmap(fn)``, run op by op instead of compiled. The scan tests below
+    unroll every scan value in Python, each the whole classifier: as one
+    program that is what XLA compiles slowest (~80 s for 128 values on a
+    2-core machine, a few seconds run eagerly). The classifiers' logic is the
+    same either way; the compiled kernel (fused, the kernel's loops) is
+    checked against the LAPACK search in test_critical_hurwitz.py and by
+    the kernel tests at the end of this file."""
+    return jax.vmap(fn)
+
+
 def _both_scans(mdl, over, scan, p):
     def per(q):
         q = {**q}
@@ -172,7 +183,7 @@ def _both_scans(mdl, over, scan, p):
     values, _ = mdl.resolve(p, exclude=(over,))
     batched = {k: jnp.asarray(np.broadcast_to(v, np.broadcast_shapes(*(u.shape for u in values.values()))))
                for k, v in values.items()}
-    return np.asarray(jax.jit(jax.vmap(per))(batched))
+    return np.asarray(_eager_vmap(per)(batched))
 
 
 @pytest.mark.parametrize("name, over, lo, hi", [
@@ -225,7 +236,7 @@ def test_a_shared_bound_decides_a_subset_of_the_per_value_scan(name, over, lo, h
     values, _ = mdl.resolve(p, exclude=(over,))
     shape = np.broadcast_shapes(*(np.shape(v) for v in values.values()))
     batched = {k: jnp.asarray(np.broadcast_to(v, shape)) for k, v in values.items()}
-    flags, sums, grouped_sums = (np.asarray(x) for x in jax.jit(jax.vmap(per))(batched))
+    flags, sums, grouped_sums = (np.asarray(x) for x in _eager_vmap(per)(batched))
     assert (grouped_sums >= sums).all()
     assert (grouped_sums <= critical_hurwitz.BOUND_LOOSENESS * (1 + 1e-12) * sums).all()
     s1, u1, sg, ug = (flags[..., i] for i in range(4))
