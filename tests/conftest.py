@@ -22,8 +22,9 @@ holding a few hundred memory mappings while JAX caches it; at Linux's
 limit (vm.max_map_count, 65530) XLA's compiler crashes the process (seen
 as segfaults in ``backend_compile_and_load`` in full runs). After each test,
 :func:`squealjax.memory_maps.relieve` clears the caches where the process
-holds more than half the limit (squealjax's own kernels check before each
-new one; the tests' own ``jax.jit`` programs do not pass there).
+holds more than 40% of the limit, quietly (squealjax's own kernels check
+before each new one, at half the limit and with a warning; the tests' own
+``jax.jit`` programs do not pass there).
 """
 
 import os
@@ -37,4 +38,4 @@ os.environ[CACHE_ENV] = "off"
 
 
 def pytest_runtest_teardown(item, nextitem):
-    memory_maps.relieve(warn=False)
+    memory_maps.relieve(fraction=0.4, warn=False)
