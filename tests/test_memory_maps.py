@@ -1,7 +1,7 @@
 """The memory-mapping guard (squealjax.memory_maps): compiled XLA programs
-hold memory mappings until their caches are cleared, and at the kernel's
-limit (vm.max_map_count) XLA's compiler crashes the process, so squealjax
-clears the caches before a new kernel where a process comes near it."""
+hold memory mappings until their caches are cleared, and at Linux's limit
+(vm.max_map_count) XLA's compiler crashes the process, so squealjax clears
+the caches before a new kernel where a process comes near it."""
 
 from __future__ import annotations
 

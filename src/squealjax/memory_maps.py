@@ -1,4 +1,4 @@
-"""Keep a long-lived process clear of the kernel's memory-mapping limit.
+"""Keep a long-lived process clear of Linux's memory-mapping limit.
 
 Every program XLA compiles for the CPU keeps its machine code in memory
 mappings of its own, a few hundred of them for a critical-speed kernel
@@ -33,7 +33,7 @@ __all__ = ["CLEAR_FRACTION", "DEFAULT_LIMIT", "count", "limit", "relieve"]
 
 
 def limit() -> int:
-    """The kernel's per-process mapping limit (``/proc/sys/vm/max_map_count``)."""
+    """Linux's per-process mapping limit (``/proc/sys/vm/max_map_count``)."""
     try:
         with open("/proc/sys/vm/max_map_count") as f:
             return int(f.read().split()[0])

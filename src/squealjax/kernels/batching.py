@@ -68,7 +68,7 @@ def compiled(point_fn: Callable, *static, names: tuple[str, ...] | None = None,
     repeated per device.
     """
     # a new kernel is about to be compiled: make room for its memory mappings
-    # first, as XLA crashes the process at the kernel's limit (squealjax.memory_maps)
+    # first, as XLA crashes the process at Linux's limit (squealjax.memory_maps)
     memory_maps.relieve()
     options = compiler_options() or None  # 512-bit vectors where they help (squealjax.devices)
     run = _chunk_function(point_fn, *static, names=names, fixed_names=fixed_names)

@@ -89,8 +89,8 @@ Agreement. Tier 1 decides exactly the reference's question wherever it
 decides (for the computed M, D, K, up to the rounding bound). Tier 2
 evaluates the same rule from other, equally accurate eigenvalues, and
 decides only where its margin is farther from zero than its own error bound
-and LAPACK's together (:data:`SIGN_MARGIN`); inside that band (~1e-11 1/s for
-von Wagner's model; LAPACK's margin jitters by ~1e-12 from one Omega to the
+and LAPACK's together (:data:`SIGN_MARGIN`); inside that band (a few 1e-11 1/s
+for von Wagner's model; LAPACK's margin jitters by ~1e-12 from one Omega to the
 next, tier 2's is smooth) tier 3 decides with LAPACK itself. So tier 2 can
 disagree with the reference only where LAPACK's rounding exceeds the bound.
 Critical speeds of a bisection on this indicator and on LAPACK's differ by
