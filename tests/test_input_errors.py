@@ -191,23 +191,50 @@ def test_errors_are_value_errors_and_squealjax_errors():
         sj.critical("vonwagner", "Omega", 2.0, 1.0)
 
 
-def test_is_stable_checks_bounds_inside_its_kernel_with_the_same_messages():
-    # the fast path checks values in the tier-1 kernel and then reports the
-    # first bad value exactly as Model.check_value does
-    import squealjax as sj
+@pytest.mark.parametrize("function", ["is_stable", "eigenvalues", "least_stable"])
+def test_large_arrays_are_checked_inside_the_kernel_with_the_same_messages(function):
+    # the fast paths check arrays of more than PYTHON_CHECK_MAX_SIZE elements
+    # in the kernel's loop and then report the first bad value exactly as
+    # Model.check_value does
+    from squealjax import analysis
 
-    good = np.linspace(1e6, 1e7, 5000)
+    n = analysis.PYTHON_CHECK_MAX_SIZE + 100
+    good = np.linspace(1e6, 1e7, n)
     cases = [
         ({"k": np.r_[good, -1.0]}, "'k' of model 'vonwagner' = -1.0 N/m is outside its physical range [0, inf)"),
-        ({"mu": np.r_[np.full(3000, 0.5), np.nan]}, "'mu' of model 'vonwagner' must be finite, got nan"),
-        ({"Omega": np.r_[np.inf, np.ones(10)]}, "'Omega' of model 'vonwagner' must be finite, got inf"),
-        ({"r": 0.0, "Omega": np.ones(7)}, "'r' of model 'vonwagner' = 0.0 m is outside its physical range (0, inf)"),
+        ({"mu": np.r_[np.full(n, 0.5), np.nan]}, "'mu' of model 'vonwagner' must be finite, got nan"),
+        ({"Omega": np.r_[np.inf, np.ones(n)]}, "'Omega' of model 'vonwagner' must be finite, got inf"),
     ]
+    call = getattr(sj, function)
     for params, message in cases:
         with pytest.raises(sj.ParameterError) as info:
-            sj.is_stable("vonwagner", **params)
+            call("vonwagner", **params)
         assert message in str(info.value)
     # the reference path checks before computing, with the same message
     with pytest.raises(sj.ParameterError, match="outside its physical range"):
-        sj.Options(method="eigenvalues").is_stable("vonwagner", k=np.r_[good, -1.0])
-    assert sj.is_stable("vonwagner", k=good).shape == good.shape
+        getattr(sj.Options(method="eigenvalues"), function)("vonwagner", k=np.r_[good[:100], -1.0])
+    if function == "is_stable":
+        assert sj.is_stable("vonwagner", k=good).shape == good.shape
+
+
+def test_small_arrays_and_scalars_are_checked_before_anything_is_compiled():
+    # a bad value in a small call gets its error at once, not after a first
+    # compilation of the kernel (several seconds)
+    import jax
+
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for function in ("is_stable", "eigenvalues", "least_stable"):
+            with pytest.raises(sj.ParameterError, match="'c1' of model 'popp' = -1.0 N/m is outside"):
+                getattr(sj, function)("popp", c1=np.r_[np.full(300, 1e5), -1.0], mu=np.full(301, 0.4))
+            with pytest.raises(sj.ParameterError, match="'m1' of model 'shin' = 0.0 kg is outside"):
+                getattr(sj, function)("shin", m1=0.0, N=np.linspace(1.0, 50.0, 17))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []

@@ -4,7 +4,8 @@ Unknown names, values that are not numbers, non-finite or non-physical
 values and shapes that do not broadcast raise
 :class:`~squealjax.errors.ParameterError` naming the value. Names, types and
 shapes are checked here, in Python, before anything is traced; the values'
-bounds too, except on the fast two-DOF paths of :meth:`Options.is_stable`,
+bounds too, except for arrays of more than :data:`PYTHON_CHECK_MAX_SIZE`
+elements on the fast two-DOF paths of :meth:`Options.is_stable`,
 :meth:`Options.eigenvalues` and :meth:`Options.least_stable`, whose compiled
 kernels check them in their own loop (a few comparisons a point instead of
 passes over every array on the calling thread) and whose results are then
@@ -41,6 +42,13 @@ INDICATORS = {
     "fast-2dof": quartic.hurwitz_indicator,
     "hurwitz": quartic.hurwitz_indicator,
 }
+#: On the fast two-DOF paths, arrays of up to this many elements (and every
+#: scalar) are checked against their bounds in Python before anything is
+#: traced, so a bad value's error comes at once, not after the kernel's first
+#: compilation (3-7 s for the eigenvalues); larger arrays are checked in the
+#: kernel's loop (:func:`_bounds_checked`), where it costs a few comparisons a
+#: point instead of ~5 ms of the calling thread per 2^20 points (1 << 16: ~0.3 ms).
+PYTHON_CHECK_MAX_SIZE = 1 << 16
 #: Per-point eigenvalue kernels of the fast path, by number of DOF (method "auto").
 FAST_EIGENVALUES = {2: (pair_roots.eigenvalues, pair_roots.least_stable)}
 
@@ -191,17 +199,18 @@ class Options:
 
     def _eigen_outputs(self, mdl: Model, which: int, params: dict):
         """Outputs of :meth:`_eigen_kernels`'s kernel ``which`` (0: eigenvalues,
-        1: least stable) at ``params``. The fast kernels check the values'
-        bounds in their own loop (:func:`_bounds_checked`), run on every
+        1: least stable) at ``params``. The fast kernels check the bounds of
+        large arrays in their own loop (:func:`_bounds_checked`; see
+        :data:`PYTHON_CHECK_MAX_SIZE`), run on every
         device, and are always looped (``batching.evaluate``'s ``looped``)."""
         fast = self._fast_eigenvalues(mdl)
-        values, shape = mdl.resolve(params, check=not fast)
+        values, shape = mdl.resolve(params, check_max_size=PYTHON_CHECK_MAX_SIZE if fast else None)
         kernel = self._eigen_kernels(mdl)[which]
         with float64():
             if not fast:
                 return batching.evaluate(kernel, (mdl,), values, shape, self.chunk_size)
             out, ok = batching.evaluate(_bounds_checked(kernel), (mdl,), values, shape, self.chunk_size,
-                                        spread=True, looped=True)
+                                        spread=True, looped=True, size_growth=batching.CHEAP_SIZE_GROWTH)
         if not ok.all():
             _raise_out_of_bounds(mdl, values)
         return out
@@ -219,14 +228,15 @@ class Options:
             values, shape = mdl.resolve(params)
             with float64():
                 return batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size) <= 0
-        # the values' bounds are checked inside the tier-1 kernel (see stability_codes)
-        values, shape = mdl.resolve(params, check=False)
+        # large arrays' bounds are checked inside the tier-1 kernel (see stability_codes)
+        values, shape = mdl.resolve(params, check_max_size=PYTHON_CHECK_MAX_SIZE)
         code, _ = self.stability_codes(mdl, values, shape)
         return (code != quartic.CLASS_UNSTABLE).reshape(shape)
 
     def stability_codes(self, model: Model, values: dict[str, np.ndarray], shape: tuple[int, ...]):
         """:meth:`is_stable`'s two-DOF stages on resolved ``values``, which
-        may come from ``resolve(..., check=False)``: tier 1 checks them
+        may come unchecked from ``resolve`` (``check=False``, or large arrays
+        under ``check_max_size``): tier 1 checks them
         (:func:`quartic.hurwitz_class_checked`), and a value out of bounds
         raises :meth:`Model.check_value`'s ParameterError before the later
         stages run.
@@ -244,7 +254,8 @@ class Options:
         """
         with float64():
             code = np.array(batching.evaluate(quartic.hurwitz_class_checked, (model,), values, shape,
-                                              self.stability_chunk_size, spread=True, looped=True)).reshape(-1)
+                                              self.stability_chunk_size, spread=True, looped=True,
+                                              size_growth=batching.CHEAP_SIZE_GROWTH)).reshape(-1)
             if (code == quartic.CLASS_INVALID).any():
                 _raise_out_of_bounds(model, values)
             counts = []
@@ -253,7 +264,8 @@ class Options:
             if open_.size:
                 code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (model,), values, shape,
                                                 self.stability_chunk_size, at=open_, spread=True,
-                                                min_chunk=batching.FALLBACK_MIN_CHUNK)
+                                                min_chunk=batching.FALLBACK_MIN_CHUNK,
+                                                size_growth=batching.CHEAP_SIZE_GROWTH)
                 open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
             counts.append(int(open_.size))
             if open_.size:
@@ -297,7 +309,8 @@ class Options:
             # are searched again with the tiered indicator, as before.
             fast = (mdl, over, scan, log, self.search.rtol)
             value, status, changes, fallback = batching.evaluate(
-                critical_hurwitz.critical_point_hurwitz, fast, values, shape, self.chunk_size, spread=True
+                critical_hurwitz.critical_point_hurwitz, fast, values, shape, self.chunk_size, spread=True,
+                size_growth=batching.CHEAP_SIZE_GROWTH,
             )
             # evaluate's outputs are fresh arrays of this call: the later passes write into them
             # (no copy: ~14 MB for 2^20 points)
@@ -306,7 +319,8 @@ class Options:
             if slow.size:  # slow crossings: the same kernel with more ITP steps
                 v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
                                                   self.chunk_size, at=slow, spread=True,
-                                                  min_chunk=batching.SLOW_PASS_MIN_CHUNK)
+                                                  min_chunk=batching.SLOW_PASS_MIN_CHUNK,
+                                                  size_growth=batching.CHEAP_SIZE_GROWTH)
                 value[slow], status[slow], changes[slow], fallback[slow] = v, st, ch, fb
             redo = np.flatnonzero(fallback != critical_hurwitz.FALLBACK_NONE)
             if redo.size:

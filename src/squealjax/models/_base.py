@@ -165,7 +165,8 @@ class Model:
         return jnp.asarray(ok)
 
     def resolve(
-        self, params: Mapping[str, object], *, exclude: Iterable[str] = (), check: bool = True
+        self, params: Mapping[str, object], *, exclude: Iterable[str] = (), check: bool = True,
+        check_max_size: int | None = None,
     ) -> tuple[dict[str, np.ndarray], tuple[int, ...]]:
         """Check user parameter values and fill in defaults.
 
@@ -178,6 +179,9 @@ class Model:
                 check the values themselves, e.g. inside a kernel with
                 :meth:`in_bounds`, and then call :meth:`check_value` for
                 the error message.
+            check_max_size: with ``check``, check only the values of at most
+                this many elements (scalars always); larger arrays are left
+                to the caller's kernel, as with ``check=False``.
 
         Returns:
             ``(values, shape)``: float64 numpy arrays for every parameter
@@ -195,7 +199,7 @@ class Model:
                 raise ParameterError(
                     f"parameter {name!r} of model {self.name!r} must be a number or an array of numbers, got {raw!r}"
                 ) from exc
-            if check:
+            if check and (check_max_size is None or arr.size <= check_max_size):
                 self.check_value(name, arr)
             values[name] = arr
         try:
