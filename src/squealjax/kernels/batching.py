@@ -1,7 +1,8 @@
 """Run a per-point kernel over many points: vmap, jit, fixed-size padded chunks.
 
-Points are processed in chunks whose size is a power of two up to
-``chunk_size`` (compiled lengths rounded up to a multiple of :data:`LANES`),
+Points are processed in chunks whose size is a power of two (of 16 for cheap
+kernels, see :data:`CHEAP_SIZE_GROWTH`) up to ``chunk_size`` (compiled
+lengths rounded up to a multiple of :data:`LANES`),
 so a handful of compiled shapes serve every request; the last chunk is padded by repeating its final valid point (valid parameters, so no
 NaN or out-of-range value is ever traced) and the padding is dropped.
 Chunks of LAPACK-free kernels are dealt out to the CPU devices in turn
@@ -145,11 +146,22 @@ LANES = 32
 SPLIT_MIN = 8192
 
 
-def padded_size(n: int, chunk_size: int) -> int:
-    """Compiled chunk length for ``n`` points: next power of two, at most ``chunk_size``."""
+#: ``size_growth`` of :func:`evaluate` for cheap kernels (a microsecond a
+#: point or less): a call below one chunk is padded to the next of 16, 256,
+#: 4096, ... points (at most the chunk size), so a kernel is compiled for at
+#: most four lengths instead of one per power of two (3-7 s each for the
+#: eigenvalue and critical-speed kernels, which is what a test suite or an
+#: interactive session of varied calls spends its time on). The padding
+#: costs at most one chunk's run (16384 critical speeds: ~5 ms).
+CHEAP_SIZE_GROWTH = 16
+
+
+def padded_size(n: int, chunk_size: int, growth: int = 2) -> int:
+    """Compiled chunk length for ``n`` points: the next power of ``growth``
+    (an integer >= 2), at most ``chunk_size``."""
     size = 1
     while size < n and size < chunk_size:
-        size *= 2
+        size *= growth
     return min(size, chunk_size) if n > 0 else 1
 
 
@@ -271,6 +283,7 @@ def evaluate(
     spread: bool = False,
     min_chunk: int = 1,
     looped: bool = False,
+    size_growth: int = 2,
 ):
     """Evaluate ``point_fn(*static, point_params)`` at every point of ``shape``.
 
@@ -304,6 +317,11 @@ def evaluate(
             so a kernel must be evaluated either always looped or never, for
             a point's result not to depend on the call: the callers in
             :mod:`squealjax.analysis` fix it per kernel.
+        size_growth: a call of fewer points than ``chunk_size`` is padded
+            to the next power of this: 2 (the default) for costly kernels
+            (LAPACK's, ~1 ms a point for a reference search), where padding
+            costs more than compiling another length;
+            :data:`CHEAP_SIZE_GROWTH` for cheap ones.
 
     Returns:
         The kernel's outputs as numpy arrays of shape ``shape + per-point
@@ -334,11 +352,15 @@ def evaluate(
             column = jax.ShapeDtypeStruct((1 + HEAD,), np.float64)
             spec = jax.eval_shape(fn, (column,) * len(names), np.zeros(len(names), np.int32), fixed)
         return jax.tree_util.tree_map(lambda s: np.empty(shape + s.shape[1:], s.dtype), spec)
-    size = max(padded_size(total, chunk_size), min(min_chunk, chunk_size))  # points a chunk
-    if spread and total <= size and total >= SPLIT_MIN:
-        # one chunk's worth, but enough to share out: one chunk per device
-        ndev = len(compute_devices())
-        size = max(padded_size(-(-total // ndev), chunk_size), min(min_chunk, chunk_size))
+    size = max(padded_size(total, chunk_size, size_growth), min(min_chunk, chunk_size))  # points a chunk
+    if spread and total <= size and total >= SPLIT_MIN and len(compute_devices()) > 1:
+        # one chunk's worth, but enough to share out: a chunk per device, or
+        # where the next length holds them all, several of the length below
+        # (so the lengths stay those of size_growth's ladder)
+        size = padded_size(-(-total // len(compute_devices())), chunk_size, size_growth)
+        if size >= total:
+            size //= size_growth
+        size = max(size, min(min_chunk, chunk_size))
     width = -(-size // LANES) * LANES  # its compiled length
     starts = range(0, total, size)
     # Several chunks: dealt out to the CPU devices (one per core, see
