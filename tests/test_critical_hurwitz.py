@@ -19,11 +19,11 @@ random points); 1e-9 is the issue's bound and leaves a 30x margin.
 from __future__ import annotations
 
 import jax
-import jax.monitoring
 import numpy as np
 import pytest
 
 import references as R
+from compile_count import counting_compiles
 import squealjax as sj
 from squealjax.kernels import batching, critical_hurwitz, quartic
 from squealjax.models import model
@@ -220,14 +220,7 @@ def test_padding_and_chunking_give_identical_results():
 
 
 def test_no_recompilation_on_later_chunks():
-    compiles = []
-
-    def listener(event, duration, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with counting_compiles() as compiles:
         opts = sj.Options(chunk_size=128, stability_chunk_size=128)
         # as many chunks as CPU devices (at least two): one chunk shape,
         # compiled once for each device the chunks are dealt out to
@@ -250,19 +243,11 @@ def test_no_recompilation_on_later_chunks():
         after = len(compiles)
         opts.is_stable("vonwagner", **slow((warm + 2) * 128 - 5))
         assert len(compiles) == after
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def test_second_passes_on_few_points_share_one_compiled_shape():
     # evaluate(at=..., min_chunk=m) pads 3 and 17 points alike to m: one
     # compilation for both (without it, one per power of two), same answers
-    compiles = []
-
-    def listener(event, duration, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
     mdl = model("vonwagner")
     rng = np.random.default_rng(9)
     p = R.random_params("vonwagner", rng, 100, exclude=("Omega",))
@@ -271,8 +256,7 @@ def test_second_passes_on_few_points_share_one_compiled_shape():
     static = (mdl, "Omega", scan, True, 1e-12)
     kernel = critical_hurwitz.critical_point_hurwitz_long
     whole = batching.evaluate(kernel, static, values, shape, 128)
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with counting_compiles() as compiles:
         for at in (np.arange(3), np.arange(40, 57)):
             part = batching.evaluate(kernel, static, values, shape, 128, at=at, min_chunk=64)
             for a, b in zip(part, whole):
@@ -280,8 +264,6 @@ def test_second_passes_on_few_points_share_one_compiled_shape():
         assert len(compiles) == 1
         batching.evaluate(kernel, static, values, shape, 128, at=np.arange(5), min_chunk=64)
         assert len(compiles) == 1
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def test_tier_1b_decides_the_lightly_unstable_points():
@@ -311,18 +293,9 @@ def test_codes_of_the_classification_kernel():
 
 def test_keyword_order_shares_the_compilation():
     # the same parameters given in another order are the same kernel call
-    compiles = []
-
-    def listener(event, duration, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
     omega = np.linspace(5.0, 60.0, 33)
     first = sj.is_stable("vonwagner", Omega=omega, mu=0.31, k=1.1e6, d=np.full(33, 4.0))
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with counting_compiles() as compiles:
         again = sj.is_stable("vonwagner", d=np.full(33, 4.0), k=1.1e6, mu=0.31, Omega=omega)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == []
     np.testing.assert_array_equal(first, again)

@@ -220,21 +220,12 @@ def test_large_arrays_are_checked_inside_the_kernel_with_the_same_messages(funct
 def test_small_arrays_and_scalars_are_checked_before_anything_is_compiled():
     # a bad value in a small call gets its error at once, not after a first
     # compilation of the kernel (several seconds)
-    import jax
+    from compile_count import counting_compiles
 
-    compiles = []
-
-    def listener(event, duration, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with counting_compiles() as compiles:
         for function in ("is_stable", "eigenvalues", "least_stable"):
             with pytest.raises(sj.ParameterError, match="'c1' of model 'popp' = -1.0 N/m is outside"):
                 getattr(sj, function)("popp", c1=np.r_[np.full(300, 1e5), -1.0], mu=np.full(301, 0.4))
             with pytest.raises(sj.ParameterError, match="'m1' of model 'shin' = 0.0 kg is outside"):
                 getattr(sj, function)("shin", m1=0.0, N=np.linspace(1.0, 50.0, 17))
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == []

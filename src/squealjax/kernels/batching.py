@@ -353,11 +353,12 @@ def evaluate(
             spec = jax.eval_shape(fn, (column,) * len(names), np.zeros(len(names), np.int32), fixed)
         return jax.tree_util.tree_map(lambda s: np.empty(shape + s.shape[1:], s.dtype), spec)
     size = max(padded_size(total, chunk_size, size_growth), min(min_chunk, chunk_size))  # points a chunk
-    if spread and total <= size and total >= SPLIT_MIN and len(compute_devices()) > 1:
+    ndev = len(compute_devices()) if spread else 1
+    if ndev > 1 and SPLIT_MIN <= total <= size:
         # one chunk's worth, but enough to share out: a chunk per device, or
         # where the next length holds them all, several of the length below
         # (so the lengths stay those of size_growth's ladder)
-        size = padded_size(-(-total // len(compute_devices())), chunk_size, size_growth)
+        size = padded_size(-(-total // ndev), chunk_size, size_growth)
         if size >= total:
             size //= size_growth
         size = max(size, min(min_chunk, chunk_size))
