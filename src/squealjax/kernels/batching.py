@@ -17,6 +17,7 @@ import functools
 from collections.abc import Callable, Mapping
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 
@@ -96,25 +97,34 @@ def _chunk_function(point_fn: Callable, *static, names: tuple[str, ...] | None,
 
     def run(arrays, offsets, fixed):
         width = arrays[0].shape[0] - HEAD
-        if fixed_names is not None:
-            fixed = {name: fixed[i] for i, name in enumerate(fixed_names)}
 
-        def chunk(start):
+        def chunk(arrays, offsets, fixed, start):
+            if fixed_names is not None:
+                fixed = {name: fixed[i] for i, name in enumerate(fixed_names)}
             columns = {name: jax.lax.dynamic_slice(a, (offsets[i] + start,), (width,))
                        for i, (name, a) in enumerate(zip(names, arrays))}
             return jax.vmap(per_point, in_axes=(0, None))(columns, fixed)
 
         if not looped:
-            return chunk(0)
-        # one pass, but a trip count XLA cannot know (offsets are below HEAD),
-        # so the loop stays a loop and its body is compiled as such
+            return chunk(arrays, offsets, fixed, 0)
+        # One pass, but a trip count XLA cannot know (offsets are below HEAD),
+        # so the loop stays a loop and its body is compiled as such. The
+        # chunk is traced once, for its output shapes and the body both
+        # (eval_shape and then the body traced it twice: ~1.4 s of the fast
+        # eigenvalues' 2.8 s trace).
+        traced, shapes = jax.make_jaxpr(chunk, return_shape=True)(arrays, offsets, fixed, jnp.int32(0))
+        chunk_jaxpr = jax.extend.core.jaxpr_as_fun(traced)
+        out_tree = jax.tree_util.tree_structure(shapes)
+
         def body(i, out):
             start = i * width
+            result = jax.tree_util.tree_unflatten(
+                out_tree, chunk_jaxpr(*jax.tree_util.tree_leaves((arrays, offsets, fixed)), start))
             return jax.tree_util.tree_map(
                 lambda o, r: jax.lax.dynamic_update_slice(o, r, (start,) + (jnp.int32(0),) * (r.ndim - 1)),
-                out, chunk(start))
+                out, result)
 
-        zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(chunk, 0))
+        zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         return jax.lax.fori_loop(0, 1 + offsets[0] // HEAD, body, zeros)
 
     return run
@@ -338,7 +348,10 @@ def evaluate(
         total, shape = int(at.size), (int(at.size),)
         varying_full = {k: v[at] for k, v in varying_full.items()}
     if not varying_full:  # every value a scalar: vmap still needs one mapped axis
-        name = next(iter(fixed))
+        # the same one whichever keywords were given, so that scalar calls of
+        # a kernel share one program (a layout costs the eigenvalue and
+        # critical kernels 4-9 s to trace and compile)
+        name = min(fixed)
         varying_full = {name: np.broadcast_to(fixed.pop(name), (total,))}
     # sorted: the same parameters given in another keyword order share the compilation
     names = tuple(sorted(varying_full))
