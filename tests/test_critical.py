@@ -375,3 +375,43 @@ def test_critical_chunking_is_identical():
     np.testing.assert_array_equal(a.value, b.value)
     np.testing.assert_array_equal(a.status, b.status)
     np.testing.assert_array_equal(a.changes, b.changes)
+
+
+def _search_one_loop(model, indicator, over, scan, log, steps, params):
+    import jax.numpy as jnp
+
+    from squealjax.kernels.critical import critical_point
+
+    return critical_point(model, indicator, over, jnp.asarray(scan), log, steps, params, one_loop=True)
+
+
+def _search_two_phases(model, indicator, over, scan, log, steps, params):
+    import jax.numpy as jnp
+
+    from squealjax.kernels.critical import critical_point
+
+    return critical_point(model, indicator, over, jnp.asarray(scan), log, steps, params, one_loop=False)
+
+
+@pytest.mark.parametrize("case,method", [("vonwagner-Omega", "auto"), ("vonwagner-Omega", "eigenvalues"),
+                                         ("shin-alpha", "eigenvalues")])
+def test_one_loop_search_equals_the_two_phase_search_bit_for_bit(case, method):
+    # critical_point(one_loop=True) evaluates the scan one value at a time in
+    # the bisection's loop (the indicator compiled once): the same flags and
+    # the same bisection arithmetic, so the same bits, for the tiered
+    # indicator (auto: its batching rule sees other batches) and LAPACK's,
+    # geometric (von Wagner) and linear (Shin's alpha, from below zero) scans
+    from squealjax.kernels import batching
+
+    name, over, lo, hi = CASES[case]
+    params, _, ref_status, _ = _case(case)
+    mdl, opts = sj.model(name), _opts(method)
+    values, shape = mdl.resolve(params, exclude=(over,))
+    search = opts.search
+    static = (mdl, opts.indicator(mdl), over, tuple(float(x) for x in search.scan(lo, hi)),
+              search.is_log(lo, hi), search.bisection_steps(lo, hi))
+    one = batching.evaluate(_search_one_loop, static, values, shape)
+    two = batching.evaluate(_search_two_phases, static, values, shape)
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a, b)
+    assert set(np.unique(one[1])) >= {int(sj.Status.CROSSING)}  # crossings were bisected

@@ -339,7 +339,10 @@ class Options:
 def _critical_point(model, indicator, over, scan, log_spacing, steps, params):
     import jax.numpy as jnp
 
-    return critical_point(model, indicator, over, jnp.asarray(scan), log_spacing, steps, params)
+    # the tiered indicator compiles for ~5 s a copy and runs only on the
+    # points the fast search hands over: one copy (see critical_point)
+    return critical_point(model, indicator, over, jnp.asarray(scan), log_spacing, steps, params,
+                          one_loop=indicator is quartic.hurwitz_indicator)
 
 
 def check_range(model: Model, over: str, lo: float, hi: float) -> tuple[float, float]:

@@ -105,6 +105,7 @@ def critical_point(
     log_spacing: bool,
     steps: int,
     params: Params,
+    one_loop: bool = False,
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Critical value of ``over`` at one point.
 
@@ -115,6 +116,13 @@ def critical_point(
         log_spacing: bisect geometrically (True) or arithmetically.
         steps: number of bisection steps.
         params: the point's other parameters, scalars.
+        one_loop: evaluate the indicator in one loop for the scan and the
+            bisection (:func:`_scan_and_bisect`), so its program is compiled
+            once, not twice: for an indicator that is costly to compile and
+            cheap to run (the tiered indicator: ~10 -> ~5 s of XLA
+            compiling, ~1.5x the run time, as the scan's values are then
+            evaluated one at a time). The same values, bit for bit
+            (``tests/test_critical.py``).
 
     Returns:
         ``(value, status, changes)``: float64 critical value (``scan[0]`` if
@@ -125,23 +133,57 @@ def critical_point(
     def unstable(x):
         return indicator(model, {**params, over: x}) > 0
 
-    flags = jax.vmap(unstable)(scan)
-    first = jnp.argmax(flags)
+    if one_loop:
+        flags, b = _scan_and_bisect(unstable, scan, log_spacing, steps)
+    else:
+        flags = jax.vmap(unstable)(scan)
+        a, b = _first_bracket(flags, scan)
+
+        def bisect(_, bracket):
+            a, b = bracket
+            mid = jnp.sqrt(a * b) if log_spacing else 0.5 * (a + b)
+            return _bisect_step(a, b, mid, unstable(mid))
+
+        a, b = jax.lax.fori_loop(0, steps, bisect, (a, b))
     found = jnp.any(flags)
     changes = jnp.sum(flags[1:] != flags[:-1]).astype(jnp.int32)
     status = jnp.where(
         flags[0], Status.UNSTABLE_AT_LO, jnp.where(found, Status.CROSSING, Status.STABLE)
     ).astype(jnp.int8)
-
-    a = scan[jnp.maximum(first - 1, 0)]  # stable end
-    b = scan[first]  # unstable end
-
-    def bisect(_, bracket):
-        a, b = bracket
-        mid = jnp.sqrt(a * b) if log_spacing else 0.5 * (a + b)
-        u = unstable(mid)
-        return jnp.where(u, a, mid), jnp.where(u, mid, b)
-
-    a, b = jax.lax.fori_loop(0, steps, bisect, (a, b))
     value = jnp.where(status == Status.CROSSING, b, jnp.where(status == Status.UNSTABLE_AT_LO, scan[0], jnp.nan))
     return value, status, changes
+
+
+def _first_bracket(flags, scan):
+    """The stable and unstable scan values around the first unstable one."""
+    first = jnp.argmax(flags)
+    return scan[jnp.maximum(first - 1, 0)], scan[first]
+
+
+def _bisect_step(a, b, mid, u):
+    """Keep the half of ``[a, b]`` (``a`` stable) whose ends differ in stability."""
+    return jnp.where(u, a, mid), jnp.where(u, mid, b)
+
+
+def _scan_and_bisect(unstable, scan, log_spacing, steps):
+    """``(flags, b)``: :func:`critical_point`'s scan flags ``(S,)`` and the
+    unstable end of its bisected bracket, from *one* loop that evaluates
+    ``unstable`` in one place: its first ``S`` passes on the scan values in
+    turn, the next ``steps`` on the bracket's midpoint (the bracket taken
+    from the flags at the first of them). A scan and a bisection written as
+    two computations compiled the indicator twice."""
+    S = scan.shape[0]
+
+    def body(i, carry):
+        flags, a, b = carry
+        scanning = i < S
+        a0, b0 = _first_bracket(flags, scan)
+        a, b = jnp.where(i == S, a0, a), jnp.where(i == S, b0, b)
+        mid = jnp.sqrt(a * b) if log_spacing else 0.5 * (a + b)
+        u = unstable(jnp.where(scanning, scan[jnp.minimum(i, S - 1)], mid))
+        flags = jnp.where(scanning, flags.at[jnp.minimum(i, S - 1)].set(u), flags)
+        a_new, b_new = _bisect_step(a, b, mid, u)
+        return flags, jnp.where(scanning, a, a_new), jnp.where(scanning, b, b_new)
+
+    flags, _, b = jax.lax.fori_loop(0, S + steps, body, (jnp.zeros(S, bool), scan[0], scan[0]))
+    return flags, b

@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from squealjax.kernels import quartic
 from squealjax.kernels.critical import Status, critical_point
 from squealjax.kernels.pointwise import Indicator, Params, state_matrix
 from squealjax.models import Model
@@ -45,7 +46,9 @@ def sensitivity_point(
     """``(critical, status, derivatives)`` at one point; ``derivatives`` has
     shape ``(len(wrt),)``: ``d critical / d wrt[i]`` (NaN unless a crossing
     was found)."""
-    value, status, _ = critical_point(model, indicator, over, scan, log_spacing, steps, params)
+    # one copy of the tiered indicator (~5 s less compiling, ~1.4x its run time; see critical_point)
+    value, status, _ = critical_point(model, indicator, over, scan, log_spacing, steps, params,
+                                      one_loop=indicator is quartic.hurwitz_indicator)
     crossing = status == Status.CROSSING
     c = jnp.where(crossing, value, scan[0])
     names = (over,) + tuple(wrt)
