@@ -22,9 +22,12 @@ holding a few hundred memory mappings while JAX caches it; at Linux's
 limit (vm.max_map_count, 65530) XLA's compiler crashes the process (seen
 as segfaults in ``backend_compile_and_load`` in full runs). After each test,
 :func:`squealjax.memory_maps.relieve` clears the caches where the process
-holds more than 40% of the limit, quietly (squealjax's own kernels check
-before each new one, at half the limit and with a warning; the tests' own
-``jax.jit`` programs do not pass there).
+holds more than 70% of the limit, quietly (squealjax's own kernels check
+before each new one, at :data:`squealjax.memory_maps.CLEAR_FRACTION` of the
+limit and with a warning; the tests' own ``jax.jit`` programs do not pass
+there, and no test compiles the ~30 programs it would take to reach the
+limit from 70%). Each clear compiles the kernels still in use again, so
+clearing rarely is faster.
 """
 
 import os
@@ -38,4 +41,4 @@ os.environ[CACHE_ENV] = "off"
 
 
 def pytest_runtest_teardown(item, nextitem):
-    memory_maps.relieve(fraction=0.4, warn=False)
+    memory_maps.relieve(fraction=0.7, warn=False)

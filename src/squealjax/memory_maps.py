@@ -25,9 +25,12 @@ import warnings
 
 #: Linux's default ``vm.max_map_count``: used where the limit cannot be read.
 DEFAULT_LIMIT = 65530
-#: Caches are cleared above this fraction of the limit: the largest single
-#: program here adds ~300 mappings, a test module's worth a few thousand.
-CLEAR_FRACTION = 0.5
+#: Caches are cleared above this fraction of the limit, checked before each
+#: new squealjax kernel: the largest single program here adds ~500 mappings,
+#: so a quarter of the limit (16000) is ample headroom. Every clear makes
+#: the programs still in use compile again (in a full test run, clearing at
+#: 40-50% of the limit recompiled ~240 s worth of kernels).
+CLEAR_FRACTION = 0.75
 
 __all__ = ["CLEAR_FRACTION", "DEFAULT_LIMIT", "count", "limit", "relieve"]
 
