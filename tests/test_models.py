@@ -66,7 +66,7 @@ def test_phi_follows_theta_unless_given():
     follow = sj.eigenvalues("vonwagner", Theta=theta)
     explicit = sj.eigenvalues("vonwagner", Theta=theta, Phi=2 * theta)
     np.testing.assert_allclose(follow, explicit, rtol=1e-14)
-    fixed = sj.eigenvalues("vonwagner", Theta=theta, Phi=0.32)
+    fixed = sj.eigenvalues("vonwagner", Theta=theta, Phi=np.full_like(theta, 0.32))  # explicit's program
     assert not np.allclose(fixed[[0, 2]], follow[[0, 2]], rtol=1e-6)
     # and in a critical search over Theta
     crit_follow = sj.critical("vonwagner", "Theta", 0.1, 0.3, Omega=40.0)
