@@ -393,14 +393,15 @@ def _search_two_phases(model, indicator, over, scan, log, steps, params):
     return critical_point(model, indicator, over, jnp.asarray(scan), log, steps, params, one_loop=False)
 
 
-@pytest.mark.parametrize("case,method", [("vonwagner-Omega", "auto"), ("vonwagner-Omega", "eigenvalues"),
-                                         ("shin-alpha", "eigenvalues")])
-def test_one_loop_search_equals_the_two_phase_search_bit_for_bit(case, method):
+@pytest.mark.parametrize("case,method,steps", [("vonwagner-Omega", "auto", None), ("vonwagner-Omega", "eigenvalues", None),
+                                               ("shin-alpha", "eigenvalues", None), ("shin-alpha", "eigenvalues", 0)])
+def test_one_loop_search_equals_the_two_phase_search_bit_for_bit(case, method, steps):
     # critical_point(one_loop=True) evaluates the scan one value at a time in
     # the bisection's loop (the indicator compiled once): the same flags and
     # the same bisection arithmetic, so the same bits, for the tiered
     # indicator (auto: its batching rule sees other batches) and LAPACK's,
-    # geometric (von Wagner) and linear (Shin's alpha, from below zero) scans
+    # geometric (von Wagner) and linear (Shin's alpha, from below zero) scans,
+    # and with no bisection step (the scan's bracket itself)
     from squealjax.kernels import batching
 
     name, over, lo, hi = CASES[case]
@@ -409,7 +410,7 @@ def test_one_loop_search_equals_the_two_phase_search_bit_for_bit(case, method):
     values, shape = mdl.resolve(params, exclude=(over,))
     search = opts.search
     static = (mdl, opts.indicator(mdl), over, tuple(float(x) for x in search.scan(lo, hi)),
-              search.is_log(lo, hi), search.bisection_steps(lo, hi))
+              search.is_log(lo, hi), search.bisection_steps(lo, hi) if steps is None else steps)
     one = batching.evaluate(_search_one_loop, static, values, shape)
     two = batching.evaluate(_search_two_phases, static, values, shape)
     for a, b in zip(one, two):

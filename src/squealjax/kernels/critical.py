@@ -119,10 +119,10 @@ def critical_point(
         one_loop: evaluate the indicator in one loop for the scan and the
             bisection (:func:`_scan_and_bisect`), so its program is compiled
             once, not twice: for an indicator that is costly to compile and
-            cheap to run (the tiered indicator: ~10 -> ~5 s of XLA
-            compiling, ~1.5x the run time, as the scan's values are then
-            evaluated one at a time). The same values, bit for bit
-            (``tests/test_critical.py``).
+            cheap to run (the tiered indicator on von Wagner's model: ~10
+            -> ~5 s of XLA compiling, 1.3x the run time on 4096 points and
+            2.5x on 4, as the scan's values are then evaluated one at a
+            time). The same values, bit for bit (``tests/test_critical.py``).
 
     Returns:
         ``(value, status, changes)``: float64 critical value (``scan[0]`` if
@@ -186,4 +186,6 @@ def _scan_and_bisect(unstable, scan, log_spacing, steps):
         return flags, jnp.where(scanning, a, a_new), jnp.where(scanning, b, b_new)
 
     flags, _, b = jax.lax.fori_loop(0, S + steps, body, (jnp.zeros(S, bool), scan[0], scan[0]))
+    if steps == 0:  # no pass took the bracket from the flags
+        b = _first_bracket(flags, scan)[1]
     return flags, b

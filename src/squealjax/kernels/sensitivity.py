@@ -46,7 +46,7 @@ def sensitivity_point(
     """``(critical, status, derivatives)`` at one point; ``derivatives`` has
     shape ``(len(wrt),)``: ``d critical / d wrt[i]`` (NaN unless a crossing
     was found)."""
-    # one copy of the tiered indicator (~5 s less compiling, ~1.4x its run time; see critical_point)
+    # one copy of the tiered indicator (~5 s less compiling, 1.3x its run time; see critical_point)
     value, status, _ = critical_point(model, indicator, over, scan, log_spacing, steps, params,
                                       one_loop=indicator is quartic.hurwitz_indicator)
     crossing = status == Status.CROSSING
