@@ -405,7 +405,7 @@ def test_one_loop_search_equals_the_two_phase_search_bit_for_bit(case, method, s
     from squealjax.kernels import batching
 
     name, over, lo, hi = CASES[case]
-    params, _, ref_status, _ = _case(case)
+    params = _case(case)[0]
     mdl, opts = sj.model(name), _opts(method)
     values, shape = mdl.resolve(params, exclude=(over,))
     search = opts.search
