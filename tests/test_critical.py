@@ -377,20 +377,16 @@ def test_critical_chunking_is_identical():
     np.testing.assert_array_equal(a.changes, b.changes)
 
 
-def _search_one_loop(model, indicator, over, scan, log, steps, params):
+def _search(model, indicator, over, scan, log, steps, params, one_loop):
     import jax.numpy as jnp
 
     from squealjax.kernels.critical import critical_point
 
-    return critical_point(model, indicator, over, jnp.asarray(scan), log, steps, params, one_loop=True)
+    return critical_point(model, indicator, over, jnp.asarray(scan), log, steps, params, one_loop=one_loop)
 
 
-def _search_two_phases(model, indicator, over, scan, log, steps, params):
-    import jax.numpy as jnp
-
-    from squealjax.kernels.critical import critical_point
-
-    return critical_point(model, indicator, over, jnp.asarray(scan), log, steps, params, one_loop=False)
+_search_one_loop = functools.partial(_search, one_loop=True)
+_search_two_phases = functools.partial(_search, one_loop=False)
 
 
 @pytest.mark.parametrize("case,method,steps", [("vonwagner-Omega", "auto", None), ("vonwagner-Omega", "eigenvalues", None),
