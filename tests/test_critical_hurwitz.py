@@ -283,6 +283,29 @@ def test_tier_1b_decides_the_lightly_unstable_points():
     assert light.sum() > 100 and np.all(code[light] == quartic.CLASS_UNSTABLE)
 
 
+@pytest.mark.parametrize("name, chunk, refine", [("vonwagner", 16384, 64), ("vonwagner", 700, 100),
+                                                 ("popp", 1 << 16, 16)])
+def test_refined_classification_equals_two_passes(monkeypatch, name, chunk, refine):
+    # evaluate_refined starts tier 1b on each tier-1 chunk's open points as it
+    # finishes: the same codes, bit for bit, as tier 1 everywhere and then tier 1b
+    # on what it left open, whatever the chunks (one or several first-stage
+    # chunks; second-stage batches full and last, padded; Popp's points: some
+    # left open by tier 1b too)
+    monkeypatch.setattr(batching, "REFINE_CHUNK", refine)
+    p = R.random_params(name, np.random.default_rng(10), 20000)
+    mdl = model(name)
+    values, shape = mdl.resolve(p)
+    code = batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape, chunk)
+    open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+    code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape, chunk, at=open_)
+    refined, still_open, first_open = batching.evaluate_refined(
+        quartic.hurwitz_class, quartic.hurwitz_class_1b, (mdl,), values, shape, chunk, quartic.CLASS_OPEN)
+    assert first_open == open_.size > 2 * refine  # several second-stage batches
+    np.testing.assert_array_equal(refined, code)
+    np.testing.assert_array_equal(still_open, np.flatnonzero(code == quartic.CLASS_OPEN))
+    assert name != "popp" or still_open.size > 10
+
+
 def test_codes_of_the_classification_kernel():
     assert {quartic.CLASS_STABLE, quartic.CLASS_UNSTABLE, quartic.CLASS_OPEN} == {0, 1, 2}
     M, D, K = R.matrices("vonwagner", {}, R.PAPER_DEFAULTS)

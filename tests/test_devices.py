@@ -28,18 +28,21 @@ SCRIPT = textwrap.dedent(
     import squealjax as sj
     from squealjax.kernels import batching
     seen, kernel = {}, [None]
-    dispatch, evaluate = batching.dispatch_chunk, batching.evaluate
+    dispatch = batching.dispatch_chunk
     def recording(fn, batch, n, fixed, device=None):
         n, out = dispatch(fn, batch, n, fixed, device)
         seen.setdefault(kernel[-1], set()).add(next(iter(jax.tree_util.tree_leaves(out))).devices().pop().id)
         return n, out
-    def named(point_fn, *args, **kwargs):  # which kernel each chunk belongs to
-        kernel.append(point_fn.__name__)
-        try:
-            return evaluate(point_fn, *args, **kwargs)
-        finally:
-            kernel.pop()
-    batching.dispatch_chunk, batching.evaluate = recording, named
+    def naming(run):  # which kernel each chunk belongs to (a refined call's: its first kernel)
+        def named(point_fn, *args, **kwargs):
+            kernel.append(point_fn.__name__)
+            try:
+                return run(point_fn, *args, **kwargs)
+            finally:
+                kernel.pop()
+        return named
+    batching.dispatch_chunk = recording
+    batching.evaluate, batching.evaluate_refined = naming(batching.evaluate), naming(batching.evaluate_refined)
     rng = np.random.default_rng(7)
     n = 3000
     p = dict(k=rng.uniform(1e6, 1e7, n), mu=rng.uniform(0.2, 0.8, n), N0=rng.uniform(1e3, 5e3, n))

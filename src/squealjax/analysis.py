@@ -238,14 +238,16 @@ class Options:
         may come unchecked from ``resolve`` (``check=False``, or large arrays
         under ``check_max_size``): tier 1 checks them
         (:func:`quartic.hurwitz_class_checked`), and a value out of bounds
-        raises :meth:`Model.check_value`'s ParameterError before the later
-        stages run.
+        raises :meth:`Model.check_value`'s ParameterError before the last
+        stage runs.
 
         Stages: tier 1 alone everywhere (one fused loop); tier 1b (with an
         estimated condition number) where tier 1 left the point open (~3% of
         random von Wagner points: growth rates between the rounding tolerance
-        and its kappa cap); the tiered indicator on what is still open (~0 of
-        von Wagner's points).
+        and its kappa cap), started on each tier-1 chunk's open points as it
+        finishes (:func:`batching.evaluate_refined`; open points are in
+        bounds); the tiered indicator on what is still open (~0 of von
+        Wagner's points).
 
         Returns:
             ``(code, open_counts)``: flat int8 :data:`quartic.CLASS_STABLE` /
@@ -253,26 +255,17 @@ class Options:
             after tier 1 and after tier 1b.
         """
         with float64():
-            code = np.array(batching.evaluate(quartic.hurwitz_class_checked, (model,), values, shape,
-                                              self.stability_chunk_size, spread=True, looped=True,
-                                              size_growth=batching.CHEAP_SIZE_GROWTH)).reshape(-1)
+            code, open_, first_open = batching.evaluate_refined(
+                quartic.hurwitz_class_checked, quartic.hurwitz_class_1b, (model,), values, shape,
+                self.stability_chunk_size, quartic.CLASS_OPEN, looped=True)
             if (code == quartic.CLASS_INVALID).any():
                 _raise_out_of_bounds(model, values)
-            counts = []
-            open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
-            counts.append(int(open_.size))
-            if open_.size:
-                code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (model,), values, shape,
-                                                self.stability_chunk_size, at=open_, spread=True,
-                                                min_chunk=batching.FALLBACK_MIN_CHUNK,
-                                                size_growth=batching.CHEAP_SIZE_GROWTH)
-                open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
-            counts.append(int(open_.size))
+            counts = (first_open, int(open_.size))
             if open_.size:
                 margin = batching.evaluate(self.indicator(model), (model,), values, shape, self.chunk_size, at=open_,
                                            min_chunk=batching.REFERENCE_MIN_CHUNK)
                 code[open_] = np.where(margin > 0, quartic.CLASS_UNSTABLE, quartic.CLASS_STABLE)
-        return code, tuple(counts)
+        return code, counts
 
     # -- critical parameter -----------------------------------------------
     def critical_result(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> CriticalResult:

@@ -275,12 +275,150 @@ class _Results:
         self.total = total
         self.arrays = None
 
-    def take(self, start: int, pending) -> None:
-        piece = collect(pending)
+    def put(self, start: int, piece) -> None:
+        """Copy one chunk's numpy outputs (padding dropped) to ``start``."""
         if self.arrays is None:
             self.arrays = jax.tree_util.tree_map(lambda a: np.empty((self.total,) + a.shape[1:], a.dtype), piece)
-        n = pending[0]
-        jax.tree_util.tree_map(lambda full, a: full.__setitem__(slice(start, start + n), a), self.arrays, piece)
+        jax.tree_util.tree_map(lambda full, a: full.__setitem__(slice(start, start + a.shape[0]), a),
+                               self.arrays, piece)
+
+
+class _Layout:
+    """How a call's parameters go to the compiled chunks (see :func:`compiled`).
+
+    Attributes:
+        total, shape: the number of points and their shape (``(len(at),)``
+            with ``at``).
+        names: the varying parameters, sorted (the same parameters given in
+            another keyword order share the compilation).
+        varying: their flat float64 arrays, in the order of ``names``.
+        fixed_names, fixed: where every scalar parameter is float64, their
+            sorted names and one array of their values (one dispatch
+            argument, not one each); else None and the dict of them.
+    """
+
+    def __init__(self, params: Mapping[str, np.ndarray], shape: tuple[int, ...], at: np.ndarray | None = None):
+        total = int(np.prod(shape, dtype=np.int64))
+        fixed = {k: v for k, v in params.items() if v.ndim == 0}
+        varying = {k: np.broadcast_to(v, shape).reshape(-1) for k, v in params.items() if v.ndim > 0}
+        if at is not None:
+            at = np.asarray(at, dtype=np.int64).reshape(-1)
+            if at.size == 0:
+                raise ValueError("evaluate(at=...) needs at least one index")
+            total, shape = int(at.size), (int(at.size),)
+            varying = {k: v[at] for k, v in varying.items()}
+        if not varying:  # every value a scalar: vmap still needs one mapped axis
+            # the same one whichever keywords were given, so that scalar calls of
+            # a kernel share one program (a layout costs the eigenvalue and
+            # critical kernels 4-9 s to trace and compile)
+            name = min(fixed)
+            varying = {name: np.broadcast_to(fixed.pop(name), (total,))}
+        self.total, self.shape = total, shape
+        self.names = tuple(sorted(varying))
+        self.varying = [varying[k] for k in self.names]
+        floats = all(np.asarray(v).dtype == np.float64 for v in fixed.values())
+        self.fixed_names = tuple(sorted(fixed)) if floats else None
+        self.fixed = np.array([fixed[k] for k in self.fixed_names], dtype=np.float64) if floats else fixed
+
+    def kernels(self, point_fn: Callable, static: tuple, devices: list, looped: bool) -> dict:
+        """``{device: compiled chunk function of point_fn}`` for ``devices``."""
+        return {d: compiled(point_fn, *static, names=self.names, fixed_names=self.fixed_names, device=d,
+                            looped=looped) for d in devices}
+
+    def gathered(self, idx: np.ndarray, width: int) -> tuple:
+        """``(arrays, offsets)`` of the points ``idx`` as :func:`compiled` takes
+        them: copied into the rows of a fresh aligned buffer (aliased by JAX,
+        so not reused), padded by repeating the last point."""
+        buf = _aligned_empty((len(self.names), width + HEAD))
+        m = idx.size
+        for row, v in zip(buf, self.varying):
+            row[:m] = np.take(v, idx)
+            row[m:] = row[m - 1]
+        return tuple(buf), np.zeros(len(self.names), np.int32)
+
+
+def _chunk_length(total: int, chunk_size: int, min_chunk: int, size_growth: int, spread: bool) -> int:
+    """Points a chunk of :func:`evaluate` (see its ``min_chunk``, ``size_growth``, ``spread``)."""
+    size = max(padded_size(total, chunk_size, size_growth), min(min_chunk, chunk_size))
+    ndev = len(compute_devices()) if spread else 1
+    if ndev > 1 and SPLIT_MIN <= total <= size:
+        # one chunk's worth, but enough to share out: a chunk per device, or
+        # where the next length holds them all, several of the length below
+        # (so the lengths stay those of size_growth's ladder)
+        size = padded_size(-(-total // ndev), chunk_size, size_growth)
+        if size >= total:
+            size //= size_growth
+        size = max(size, min(min_chunk, chunk_size))
+    return size
+
+
+class _Pipeline:
+    """Chunks in flight, finished in the order they were started.
+
+    Several chunks: dealt out to the CPU devices (one per core, see
+    squealjax.devices) in turn, a few in flight per device, so the cores
+    compute side by side while this thread pads and copies the next ones.
+    A single chunk (fewer than SPLIT_MIN points) runs on the first device
+    only (another device would compile the kernel once more for little),
+    committed to it like the first of several, so one- and many-chunk calls
+    share a compilation. Kernels that are not spread keep one chunk in
+    flight: independent computations may run at once even on one device,
+    which is what jaxlib's LAPACK kernels must not do (see :func:`evaluate`'s
+    ``spread``).
+
+    :meth:`start` dispatches a chunk to the next device in turn (JAX runs it
+    asynchronously); :meth:`settle` waits for the oldest until at most
+    ``keep`` are in flight, handing each one's numpy outputs (padding
+    dropped) to the callback it was started with. A callback may start more
+    (a second stage on a first stage's results): they queue behind the
+    chunks in flight, and the same loop waits for them.
+    """
+
+    def __init__(self, chunks: int, spread: bool):
+        self.devices = compute_devices()[: max(1, chunks)] if spread else [None]
+        self.window = IN_FLIGHT_PER_DEVICE * len(self.devices) if spread else 1
+        self.turn, self.queue = 0, collections.deque()
+
+    def start(self, fns: dict, batch: tuple, n: int, fixed, done: Callable) -> None:
+        device = self.devices[self.turn % len(self.devices)]
+        self.turn += 1
+        self.queue.append((dispatch_chunk(fns[device], batch, n, fixed, device), done))
+
+    def settle(self, keep: int = 0) -> None:
+        """Wait for the oldest chunks until at most ``keep`` are in flight."""
+        while len(self.queue) > keep:
+            pending, done = self.queue.popleft()
+            done(collect(pending))
+
+
+def _start_chunks(pipeline: _Pipeline, fns: dict, layout: _Layout, size: int, done: Callable) -> None:
+    """Start ``fns`` on every point of ``layout``, ``size`` points a chunk;
+    ``done(start, outputs)`` as each finishes (the last few may still be in
+    flight on return: ``pipeline.settle()``)."""
+    width = -(-size // LANES) * LANES  # the compiled length
+    inputs = _Inputs(layout.varying, size, width)
+    # The scalars go with each chunk as the numpy values they are: the pinned
+    # jit's C++ dispatch places them in a few us; device_put of the dict,
+    # once per device and call, cost ~65 us a scalar (is_stable on 2^20 von
+    # Wagner points, two calls of five scalars on two devices: 15 -> 12 ms).
+    for start in range(0, layout.total, size):
+        arrays, offsets, n, buf = inputs.fill(start)
+
+        def finished(piece, start=start, buf=buf):
+            done(start, piece)
+            inputs.release(buf)  # its chunk is done: the buffer may be refilled
+
+        pipeline.start(fns, (arrays, offsets), n, layout.fixed, finished)
+        pipeline.settle(pipeline.window - 1)
+
+
+def _empty_outputs(point_fn: Callable, static: tuple, layout: _Layout, looped: bool):
+    """Empty outputs of the kernel's per-point shapes (a call of no points)."""
+    fn = compiled(point_fn, *static, names=layout.names, fixed_names=layout.fixed_names, looped=looped)
+    with float64():
+        column = jax.ShapeDtypeStruct((1 + HEAD,), np.float64)
+        spec = jax.eval_shape(fn, (column,) * len(layout.names), np.zeros(len(layout.names), np.int32), layout.fixed)
+    return jax.tree_util.tree_map(lambda s: np.empty(layout.shape + s.shape[1:], s.dtype), spec)
 
 
 def evaluate(
@@ -338,79 +476,104 @@ def evaluate(
         shape``, or ``(len(at),) + per-point shape`` with ``at``: fresh,
         writable arrays of this call (a caller may write into them).
     """
-    total = int(np.prod(shape, dtype=np.int64))
-    fixed = {k: v for k, v in params.items() if v.ndim == 0}
-    varying_full = {k: np.broadcast_to(v, shape).reshape(-1) for k, v in params.items() if v.ndim > 0}
-    if at is not None:
-        at = np.asarray(at, dtype=np.int64).reshape(-1)
-        if at.size == 0:
-            raise ValueError("evaluate(at=...) needs at least one index")
-        total, shape = int(at.size), (int(at.size),)
-        varying_full = {k: v[at] for k, v in varying_full.items()}
-    if not varying_full:  # every value a scalar: vmap still needs one mapped axis
-        # the same one whichever keywords were given, so that scalar calls of
-        # a kernel share one program (a layout costs the eigenvalue and
-        # critical kernels 4-9 s to trace and compile)
-        name = min(fixed)
-        varying_full = {name: np.broadcast_to(fixed.pop(name), (total,))}
-    # sorted: the same parameters given in another keyword order share the compilation
-    names = tuple(sorted(varying_full))
-    # float64 scalars travel as one array (one dispatch argument, not one each)
-    fixed_names = tuple(sorted(fixed)) if all(np.asarray(v).dtype == np.float64 for v in fixed.values()) else None
-    if fixed_names is not None:
-        fixed = np.array([fixed[k] for k in fixed_names], dtype=np.float64)
-    if total == 0:  # no points (an empty axis): empty outputs of the kernel's per-point shapes
-        fn = compiled(point_fn, *static, names=names, fixed_names=fixed_names, looped=looped)
-        with float64():
-            column = jax.ShapeDtypeStruct((1 + HEAD,), np.float64)
-            spec = jax.eval_shape(fn, (column,) * len(names), np.zeros(len(names), np.int32), fixed)
-        return jax.tree_util.tree_map(lambda s: np.empty(shape + s.shape[1:], s.dtype), spec)
-    size = max(padded_size(total, chunk_size, size_growth), min(min_chunk, chunk_size))  # points a chunk
-    ndev = len(compute_devices()) if spread else 1
-    if ndev > 1 and SPLIT_MIN <= total <= size:
-        # one chunk's worth, but enough to share out: a chunk per device, or
-        # where the next length holds them all, several of the length below
-        # (so the lengths stay those of size_growth's ladder)
-        size = padded_size(-(-total // ndev), chunk_size, size_growth)
-        if size >= total:
-            size //= size_growth
-        size = max(size, min(min_chunk, chunk_size))
-    width = -(-size // LANES) * LANES  # its compiled length
-    starts = range(0, total, size)
-    # Several chunks: dealt out to the CPU devices (one per core, see
-    # squealjax.devices) in turn, a few in flight per device, so the cores
-    # compute side by side while this thread pads and copies the next ones.
-    # A single chunk (fewer than SPLIT_MIN points) runs on the first device
-    # only (another device would compile the kernel once more for little),
-    # committed to it like the first of several, so one- and many-chunk
-    # calls share a compilation.
-    # Kernels that are not spread keep one chunk in flight: independent
-    # computations may run at once even on one device, which is what
-    # jaxlib's LAPACK kernels must not do (see ``spread``).
-    if spread:
-        devices = compute_devices()[: max(1, len(starts))]
-    else:
-        devices = [None]
-    window = IN_FLIGHT_PER_DEVICE * len(devices) if spread else 1
-    # The scalars go with each chunk as the numpy values they are: the pinned
-    # jit's C++ dispatch places them in a few us; device_put of the dict,
-    # once per device and call, cost ~65 us a scalar (is_stable on 2^20 von
-    # Wagner points, two calls of five scalars on two devices: 15 -> 12 ms).
-    fns = {d: compiled(point_fn, *static, names=names, fixed_names=fixed_names, device=d, looped=looped)
-           for d in devices}
-    inputs, results, in_flight = _Inputs([varying_full[k] for k in names], size, width), _Results(total), collections.deque()
+    layout = _Layout(params, shape, at)
+    if layout.total == 0:  # no points (an empty axis)
+        return _empty_outputs(point_fn, static, layout, looped)
+    size = _chunk_length(layout.total, chunk_size, min_chunk, size_growth, spread)
+    pipeline = _Pipeline(-(-layout.total // size), spread)
+    results = _Results(layout.total)
+    _start_chunks(pipeline, layout.kernels(point_fn, static, pipeline.devices, looped), layout, size, results.put)
+    pipeline.settle()
+    return jax.tree_util.tree_map(lambda a: a.reshape(layout.shape + a.shape[1:]), results.arrays)
 
-    def finish():
-        start, buf, pending = in_flight.popleft()
-        results.take(start, pending)
-        inputs.release(buf)  # its chunk is done: the buffer may be refilled
 
-    for i, start in enumerate(starts):
-        device = devices[i % len(devices)]
-        arrays, offsets, n, buf = inputs.fill(start)
-        in_flight.append((start, buf, dispatch_chunk(fns[device], (arrays, offsets), n, fixed, device)))
-        if len(in_flight) >= window:
-            finish()
-    while in_flight:
-        finish()
-    return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), results.arrays)
+#: Points a chunk of :func:`evaluate_refined`'s second stage (its last one
+#: padded to this or to ``min_chunk``: two compiled lengths).
+REFINE_CHUNK = 1 << 12
+
+
+def evaluate_refined(
+    first_fn: Callable,
+    second_fn: Callable,
+    static: tuple,
+    params: Mapping[str, np.ndarray],
+    shape: tuple[int, ...],
+    chunk_size: int,
+    open_code: int,
+    *,
+    min_chunk: int = FALLBACK_MIN_CHUNK,
+    looped: bool = False,
+    size_growth: int = CHEAP_SIZE_GROWTH,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """A cheap classifier and its refinement: ``first_fn`` at every point,
+    then ``second_fn`` at the points it left open (output ``open_code``).
+
+    The same codes as ``evaluate(first_fn, ...)`` followed by
+    ``evaluate(second_fn, ..., at=<its open points>)`` (elementwise kernels:
+    bit for bit), but the second stage overlaps the first instead of
+    following it: each first-stage chunk's open points are gathered as soon
+    as it finishes, and every :data:`REFINE_CHUNK` of them start the second
+    kernel on the next device, behind the first stage's chunks in flight.
+    (After the first stage, gathering the ~3% of 2^20 von Wagner points
+    tier 1 leaves open cost ~3 ms on one thread, as long as reading every
+    point: numpy's gather is ~7 ns an element.) Both kernels are spread over
+    the devices (LAPACK-free kernels only: see :func:`evaluate`'s ``spread``).
+
+    Args:
+        first_fn, second_fn: per-point kernels returning one integer code
+            each, of the same dtype.
+        static, params, shape, chunk_size, looped, size_growth: as for
+            :func:`evaluate` (``looped`` for the first kernel; the second
+            is never looped).
+        open_code: the code of an undecided point.
+        min_chunk: the second stage's last chunk is padded to at least this
+            many points.
+
+    Returns:
+        ``(codes, still_open, first_open)``: the flat codes (fresh,
+        writable), the sorted flat indices of the points the second stage
+        left open too, and how many the first left open.
+    """
+    layout = _Layout(params, shape)
+    if layout.total == 0:
+        codes = _empty_outputs(first_fn, static, layout, looped).reshape(-1)
+        return codes, np.zeros(0, np.int64), 0
+    size = _chunk_length(layout.total, chunk_size, 1, size_growth, True)
+    pipeline = _Pipeline(-(-layout.total // size), True)
+    first, second = (layout.kernels(fn, static, pipeline.devices, lp)
+                     for fn, lp in ((first_fn, looped), (second_fn, False)))
+    results = _Results(layout.total)
+    batch = min(REFINE_CHUNK, chunk_size)
+    staged, still_open, first_open = [], [], [0]
+
+    def start_second(idx):
+        m = idx.size
+        width = -(-max(padded_size(m, batch, size_growth), min(min_chunk, batch)) // LANES) * LANES
+
+        def finished(codes):
+            results.arrays[idx] = codes
+            still_open.append(idx[codes == open_code])
+
+        pipeline.start(second, layout.gathered(idx, width), m, layout.fixed, finished)
+
+    def first_done(start, codes):
+        results.put(start, codes)
+        local = np.flatnonzero(codes == open_code)
+        if local.size:
+            first_open[0] += local.size
+            staged.append(local + start)
+            if sum(s.size for s in staged) >= batch:
+                ready = np.concatenate(staged)
+                staged.clear()
+                for lo in range(0, ready.size - batch + 1, batch):
+                    start_second(ready[lo : lo + batch])
+                if ready.size % batch:
+                    staged.append(ready[ready.size - ready.size % batch :])
+
+    _start_chunks(pipeline, first, layout, size, first_done)
+    pipeline.settle()  # the last first-stage chunks stage their open points too
+    if staged:
+        start_second(np.concatenate(staged))
+        pipeline.settle()
+    left = np.sort(np.concatenate(still_open)) if still_open else np.zeros(0, np.int64)
+    return results.arrays, left, first_open[0]
