@@ -514,10 +514,11 @@ def evaluate_refined(
     following it: each first-stage chunk's open points are gathered as soon
     as it finishes, and every :data:`REFINE_CHUNK` of them start the second
     kernel on the next device, behind the first stage's chunks in flight.
-    (After the first stage, gathering the ~3% of 2^20 von Wagner points
-    tier 1 leaves open cost ~3 ms on one thread, as long as reading every
-    point: numpy's gather is ~7 ns an element.) Both kernels are spread over
-    the devices (LAPACK-free kernels only: see :func:`evaluate`'s ``spread``).
+    (Gathering, after the whole first stage, the ~3% of 2^20 von Wagner
+    points tier 1 leaves open took 1-3 ms of one thread, numpy's gather
+    being ~7 ns an element, while the other core waited; overlapped,
+    ``is_stable`` measured ~8% faster.) Both kernels are spread over the
+    devices (LAPACK-free kernels only: see :func:`evaluate`'s ``spread``).
 
     Args:
         first_fn, second_fn: per-point kernels returning one integer code
