@@ -341,16 +341,22 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         def classify(i):
             return _classify(model, over, params, scan[i])
 
-    def advance(i, state, stable, unstable):
-        first1 = state & ((1 << bits) - 1)
-        changes = (state >> bits) & ((1 << bits) - 1)
-        previous = (state >> (2 * bits)) & 1
-        band = (state >> (2 * bits + 1)) & 1
-        u = unstable.astype(jnp.int64)
+    def unpack(state):  # (first unstable index + 1, changes, previous flag, band flag)
+        return (state & ((1 << bits) - 1), (state >> bits) & ((1 << bits) - 1),
+                ((state >> (2 * bits)) & 1) == 1, ((state >> (2 * bits + 1)) & 1) == 1)
+
+    def pack(first1, changes, previous, band):
+        return first1 | (changes << bits) | (previous.astype(jnp.int64) << (2 * bits)) | (
+            band.astype(jnp.int64) << (2 * bits + 1))
+
+    def update(i, fields, stable, unstable):
+        first1, changes, previous, band = fields
         first1 = jnp.where((first1 == 0) & unstable, i + 1, first1)
-        changes = changes + ((i > 0) & (u != previous)).astype(jnp.int64)
-        band = band | (~(stable | unstable)).astype(jnp.int64)
-        return first1 | (changes << bits) | (u << (2 * bits)) | (band << (2 * bits + 1))
+        changes = changes + ((i > 0) & (unstable != previous)).astype(jnp.int64)
+        return first1, changes, unstable, band | ~(stable | unstable)
+
+    def advance(i, state, stable, unstable):
+        return pack(*update(i, unpack(state), stable, unstable))
 
     group = getattr(classify, "group", None)
     if group is None:  # the general scan: one value a step
@@ -363,9 +369,13 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         full = size // g_size
 
         def group_step(g, state, count=g_size):
+            # unpacked once a group, not once a value: the group's values are
+            # one straight line of code (critical kernel 652-667 -> 606-627 ns
+            # a point, von Wagner on one core, the same results bit for bit)
+            fields = unpack(state)
             for t, decided in enumerate(group(g, count)):
-                state = advance(g * g_size + t, state, *decided)
-            return state
+                fields = update(g * g_size + t, fields, *decided)
+            return pack(*fields)
 
         state = jax.lax.fori_loop(0, full, group_step, jnp.int64(0), unroll=max(1, unroll // g_size))
         if size > full * g_size:  # the last, shorter group
