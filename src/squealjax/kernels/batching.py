@@ -337,6 +337,11 @@ class _Layout:
         return tuple(buf), np.zeros(len(self.names), np.int32)
 
 
+def _width(size: int) -> int:
+    """The compiled length of a chunk of ``size`` points (a multiple of :data:`LANES`)."""
+    return -(-size // LANES) * LANES
+
+
 def _chunk_length(total: int, chunk_size: int, min_chunk: int, size_growth: int, spread: bool) -> int:
     """Points a chunk of :func:`evaluate` (see its ``min_chunk``, ``size_growth``, ``spread``)."""
     size = max(padded_size(total, chunk_size, size_growth), min(min_chunk, chunk_size))
@@ -395,7 +400,7 @@ def _start_chunks(pipeline: _Pipeline, fns: dict, layout: _Layout, size: int, do
     """Start ``fns`` on every point of ``layout``, ``size`` points a chunk;
     ``done(start, outputs)`` as each finishes (the last few may still be in
     flight on return: ``pipeline.settle()``)."""
-    width = -(-size // LANES) * LANES  # the compiled length
+    width = _width(size)
     inputs = _Inputs(layout.varying, size, width)
     # The scalars go with each chunk as the numpy values they are: the pinned
     # jit's C++ dispatch places them in a few us; device_put of the dict,
@@ -545,31 +550,31 @@ def evaluate_refined(
                      for fn, lp in ((first_fn, looped), (second_fn, False)))
     results = _Results(layout.total)
     batch = min(REFINE_CHUNK, chunk_size)
-    staged, still_open, first_open = [], [], [0]
+    staged, still_open, counts = [], [], {"first_open": 0, "staged": 0}
 
     def start_second(idx):
-        m = idx.size
-        width = -(-max(padded_size(m, batch, size_growth), min(min_chunk, batch)) // LANES) * LANES
+        width = _width(_chunk_length(idx.size, batch, min_chunk, size_growth, spread=False))
 
         def finished(codes):
             results.arrays[idx] = codes
             still_open.append(idx[codes == open_code])
 
-        pipeline.start(second, layout.gathered(idx, width), m, layout.fixed, finished)
+        pipeline.start(second, layout.gathered(idx, width), idx.size, layout.fixed, finished)
 
     def first_done(start, codes):
         results.put(start, codes)
         local = np.flatnonzero(codes == open_code)
         if local.size:
-            first_open[0] += local.size
+            counts["first_open"] += local.size
+            counts["staged"] += local.size
             staged.append(local + start)
-            if sum(s.size for s in staged) >= batch:
+            if counts["staged"] >= batch:
                 ready = np.concatenate(staged)
-                staged.clear()
-                for lo in range(0, ready.size - batch + 1, batch):
+                full = ready.size - ready.size % batch
+                for lo in range(0, full, batch):
                     start_second(ready[lo : lo + batch])
-                if ready.size % batch:
-                    staged.append(ready[ready.size - ready.size % batch :])
+                staged[:] = [ready[full:]] if full < ready.size else []
+                counts["staged"] = ready.size - full
 
     _start_chunks(pipeline, first, layout, size, first_done)
     pipeline.settle()  # the last first-stage chunks stage their open points too
@@ -577,4 +582,4 @@ def evaluate_refined(
         start_second(np.concatenate(staged))
         pipeline.settle()
     left = np.sort(np.concatenate(still_open)) if still_open else np.zeros(0, np.int64)
-    return results.arrays, left, first_open[0]
+    return results.arrays, left, counts["first_open"]
