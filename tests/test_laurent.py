@@ -437,3 +437,100 @@ def test_negative_powers_and_scans_reaching_zero_take_the_general_scan():
     assert critical_hurwitz._laurent_classifier(mdl, "Omega", values, (0.0, 2.0)) is None  # 1/Omega at 0
     values, _ = model("shin").resolve({}, exclude=("N",))
     assert critical_hurwitz._laurent_classifier(model("shin"), "N", values, (0.0, 2.0)) is not None
+
+
+def _shifted_at_points(name, over, p, scan):
+    """The Laurent scan's shifted coefficients of each point, as floats."""
+    mdl = model(name)
+    values, _ = mdl.resolve(p, exclude=(over,))
+    n = len(next(iter(p.values())))
+    out = []
+    for i in range(n):
+        q = {k: float(np.broadcast_to(v, (n,))[i]) for k, v in values.items()}
+        lq, shifted, _ = critical_hurwitz._laurent_shifted(mdl, over, q, scan)
+        out.append((lq.rounding(), tuple({k: (float(v), float(b)) for k, (v, b) in c.items()} for c in shifted)))
+    return out
+
+
+def test_expanded_hurwitz_is_within_its_bound_of_the_exact_expansion():
+    # the exact H3 of the computed c_ik, in rational arithmetic (an
+    # independent expansion), against LaurentHurwitz's float64 one: each
+    # coefficient within its stated bound, and the evaluation at scan values
+    # within its own, on random points (damped, undamped, no friction)
+    from fractions import Fraction
+
+    rng = np.random.default_rng(21)
+    p = R.random_params("vonwagner", rng, 24, exclude=("Omega",))
+    p["d"][:4] = 0.0
+    p["mu"][4:8] = 0.0
+    scan = tuple(float(x) for x in sj.Search().scan(1e-2, 1e4))
+    for rounding, shifted in _shifted_at_points("vonwagner", "Omega", p, scan):
+        sign = -1.0 if next(iter(shifted[0].values()))[0] < 0 else 1.0
+        signed = tuple({k: (sign * v, b) for k, (v, b) in c.items()} for c in shifted)
+        hl = quartic_laurent.hurwitz_laurent(signed, rounding)
+        exact = {}
+
+        def mul(a, b):
+            out = {}
+            for j, x in a.items():
+                for k, y in b.items():
+                    out[j + k] = out.get(j + k, 0) + x * y
+            return out
+
+        c4, c3, c2, c1, c0 = ({k: Fraction(v) for k, (v, _) in c.items()} for c in signed)
+        for sgn, part in ((1, mul(mul(c3, c2), c1)), (-1, mul(mul(c4, c1), c1)), (-1, mul(mul(c3, c3), c0))):
+            for k, v in part.items():
+                exact[k] = exact.get(k, 0) + sgn * v
+        assert set(exact) == set(hl.powers)
+        for k in hl.powers:
+            # the float64 expansion's own rounding: well inside the stated
+            # bound, which also covers the c_ik's rounding from the model
+            err = abs(Fraction(float(hl.values[k])) - exact[k])
+            assert err <= (hl.coefficient_rounding - 3 * rounding) * EPS * Fraction(float(hl.sums[k])), k
+        for x in scan[::9]:
+            value = sum(float(hl.values[k]) * x**k for k in hl.powers)
+            true = float(sum(v * Fraction(x) ** k for k, v in exact.items()))
+            bound = hl.evaluation_rounding * EPS * sum(float(hl.sums[k]) * x**k for k in hl.powers)
+            assert abs(value - true) <= bound
+
+
+def test_constant_sign_agrees_with_the_scan_and_the_lapack_search():
+    # where constant_sign decides, the scan kernel says the same (stable or
+    # unstable at every value, no change); the API, which skips those points'
+    # scan, answers bit for bit as the scan alone, and as LAPACK's search
+    rng = np.random.default_rng(22)
+    n = 1024
+    p = R.random_params("vonwagner", rng, n, exclude=("Omega",))
+    p["d"][:64] = 0.0  # undamped: c3 comes from the shift alone
+    p["mu"][64:128] = 0.0  # no friction
+    mdl = model("vonwagner")
+    values, shape = mdl.resolve(p, exclude=("Omega",))
+    search = sj.Search()
+    scan = tuple(float(x) for x in search.scan(1e-2, 1e4))
+    code = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, "Omega", scan), values, shape, 512))
+    static = (mdl, "Omega", scan, search.is_log(1e-2, 1e4), search.rtol)
+    value, status, changes, fallback = (np.asarray(x) for x in batching.evaluate(
+        critical_hurwitz.critical_point_hurwitz, static, values, shape, 512))
+    stable, unstable = code == critical_hurwitz.SIGN_STABLE, code == critical_hurwitz.SIGN_UNSTABLE
+    assert 0.2 < stable.mean() < 0.9  # about half, as the docstring says
+    assert (status[stable] == sj.Status.STABLE).all() and (changes[stable] == 0).all()
+    assert (status[unstable] == sj.Status.UNSTABLE_AT_LO).all() and (changes[unstable] == 0).all()
+    assert (fallback[stable | unstable] == critical_hurwitz.FALLBACK_NONE).all()
+    fast = sj.critical_result(mdl, "Omega", 1e-2, 1e4, **p)
+    np.testing.assert_array_equal(fast.status, status)  # the scan kernel alone, before any later pass
+    keep = fallback == critical_hurwitz.FALLBACK_NONE
+    np.testing.assert_array_equal(fast.value[keep], value[keep])
+    np.testing.assert_array_equal(fast.changes[keep], changes[keep])
+    ref = sj.Options(method="eigenvalues").critical_result(mdl, "Omega", 1e-2, 1e4,
+                                                           **{k: v[stable | unstable] for k, v in p.items()})
+    np.testing.assert_array_equal(ref.status, fast.status[stable | unstable])
+    np.testing.assert_array_equal(ref.changes, 0)
+
+
+def test_constant_sign_applies_only_where_its_proof_does():
+    mdl = model("vonwagner")
+    values, _ = mdl.resolve({}, exclude=("Omega",))
+    assert critical_hurwitz.constant_sign_applies(mdl, "Omega", values, (1.0, 2.0))
+    assert not critical_hurwitz.constant_sign_applies(mdl, "Omega", values, (0.0, 2.0))  # 1/Omega at 0
+    shin, _ = model("shin").resolve({}, exclude=("N",))
+    assert not critical_hurwitz.constant_sign_applies(model("shin"), "N", shin, (0.0, 2.0))  # x <= 0

@@ -301,13 +301,7 @@ class Options:
             # it cannot vouch for (rounding band, ill-conditioned crossings)
             # are searched again with the tiered indicator, as before.
             fast = (mdl, over, scan, log, self.search.rtol)
-            value, status, changes, fallback = batching.evaluate(
-                critical_hurwitz.critical_point_hurwitz, fast, values, shape, self.chunk_size, spread=True,
-                size_growth=batching.CHEAP_SIZE_GROWTH,
-            )
-            # evaluate's outputs are fresh arrays of this call: the later passes write into them
-            # (no copy: ~14 MB for 2^20 points)
-            value, status, changes, fallback = (np.asarray(x).reshape(-1) for x in (value, status, changes, fallback))
+            value, status, changes, fallback = self._critical_fast(mdl, over, scan, lo, fast, values, shape)
             slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
             if slow.size:  # slow crossings: the same kernel with more ITP steps
                 v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
@@ -322,6 +316,37 @@ class Options:
                 value[redo], status[redo], changes[redo] = v, st, ch
         value, status, changes = (x.reshape(shape) for x in (value, status, changes))
         return CriticalResult(value, status, changes, over, lo, hi)
+
+    def _critical_fast(self, mdl, over, scan, lo, fast, values, shape):
+        """The two-DOF fast search's first pass: flat ``(value, status,
+        changes, fallback)`` arrays (fresh: the later passes write into them).
+        Where :func:`critical_hurwitz.constant_sign` proves a point's sign
+        the same at every scan value (about half of random von Wagner points:
+        ~1/12 of the scan kernel's cost a point), that is its answer; the scan
+        kernel runs on the rest."""
+        n = math.prod(shape)
+        args = (values, shape, self.chunk_size)
+        if critical_hurwitz.constant_sign_applies(mdl, over, mdl.resolve({}, exclude=(over,))[0], scan):
+            sign = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, over, scan), *args, spread=True,
+                                                size_growth=batching.CHEAP_SIZE_GROWTH)).reshape(-1)
+            rest = np.flatnonzero(sign == critical_hurwitz.SIGN_UNKNOWN)
+        else:
+            sign, rest = None, None
+        if sign is None or rest.size == n:
+            out = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast, *args, spread=True,
+                                    size_growth=batching.CHEAP_SIZE_GROWTH)
+            # evaluate's outputs are fresh arrays of this call (no copy: ~14 MB for 2^20 points)
+            return tuple(np.asarray(x).reshape(-1) for x in out)
+        unstable = sign == critical_hurwitz.SIGN_UNSTABLE
+        value = np.where(unstable, float(scan[0]), np.nan)
+        status = np.where(unstable, Status.UNSTABLE_AT_LO, Status.STABLE).astype(np.int8)
+        changes = np.zeros(n, np.int32)
+        fallback = np.full(n, critical_hurwitz.FALLBACK_NONE, np.int8)
+        if rest.size:
+            out = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast, *args, at=rest, spread=True,
+                                    size_growth=batching.CHEAP_SIZE_GROWTH)
+            value[rest], status[rest], changes[rest], fallback[rest] = out
+        return value, status, changes, fallback
 
     def critical(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> np.ndarray:
         """float64 array of critical values: NaN where stable on ``[lo, hi]``,

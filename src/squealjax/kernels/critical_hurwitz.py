@@ -64,6 +64,13 @@ value's minimum of four ratios is found by cross-multiplication with one
 division, and ``kappa_hat`` (complex arithmetic, two more divisions) is left
 out of the loop (measured together: 0.24 -> 1.2M points/s).
 
+Constant sign. :func:`constant_sign` proves, from the same Laurent
+coefficients and ``H3`` expanded into one Laurent polynomial (Descartes'
+rule of signs), that a point's test has one answer at every scan value:
+such points (about half of random von Wagner points over 1e-2..1e4, at
+~1/12 of this kernel's cost) need no scan; :meth:`squealjax.Options.critical_result`
+runs it first and this kernel on the rest.
+
 Fallback. A point is flagged (``fallback != 0``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
 a crossing with ``kappa_hat > 1 + KAPPA_SLACK`` (e.g. every undamped
@@ -223,6 +230,28 @@ def bound_group(abs_powers: dict[int, np.ndarray]) -> int:
     return group
 
 
+def _laurent_shifted(model, over, params, scan):
+    """``(lq, shifted, values)``: the model's quartic in ``over`` as Laurent
+    polynomials, its coefficients shifted by the point's one constant ``s =
+    max(base(lo), base(hi))`` (see :func:`_laurent_classifier`), and the scan
+    as a float64 numpy array; None where the model is not Laurent in
+    ``over``, the scan is not concrete, or a negative power meets a scan
+    value ``<= 0``."""
+    if isinstance(scan, jax.core.Tracer):
+        return None
+    values = np.asarray(scan, dtype=np.float64)
+    lq = quartic_laurent.laurent_quartic(model, over, params)
+    if lq is None or (min(lq.all_powers) < 0 and values.min() <= 0):
+        return None
+    lo, hi = float(values[0]), float(values[-1])
+
+    def base_at(x):
+        M, D, K = lq.entries_at(x)
+        return quartic._tolerances(M, D, K, lq.coefficients_at(x)[0])[0]
+
+    return lq, lq.shifted(jnp.maximum(base_at(lo), base_at(hi))), values
+
+
 def _laurent_classifier(model, over, params, scan):
     """``classify(i) -> (stable, unstable)`` at scan value ``i``, from the
     quartic's Laurent coefficients in ``over``
@@ -254,20 +283,10 @@ def _laurent_classifier(model, over, params, scan):
     the scan elsewhere goes unseen, and can change the stability-change
     count, or the status where it is the point's only unstable stretch.
     """
-    if isinstance(scan, jax.core.Tracer):
+    shifted = _laurent_shifted(model, over, params, scan)
+    if shifted is None:
         return None
-    values = np.asarray(scan, dtype=np.float64)
-    lq = quartic_laurent.laurent_quartic(model, over, params)
-    if lq is None or (min(lq.all_powers) < 0 and values.min() <= 0):
-        return None
-    lo, hi = float(values[0]), float(values[-1])
-
-    def base_at(x):
-        M, D, K = lq.entries_at(x)
-        return quartic._tolerances(M, D, K, lq.coefficients_at(x)[0])[0]
-
-    s = jnp.maximum(base_at(lo), base_at(hi))
-    shifted = lq.shifted(s)
+    lq, shifted, values = shifted
     rounding = lq.rounding()
     powers = quartic_laurent.powers_table(lq.powers, values)
     abs_powers = {k: np.abs(v) for k, v in powers.items()}
@@ -449,3 +468,73 @@ def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
     second pass on the points the first one flags (slow crossings converge
     here; the other reasons to flag stay flagged)."""
     return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS)
+
+
+#: Codes of :func:`constant_sign`: the scan must decide; stable at every
+#: value ``> 0``; unstable at every value ``> 0``.
+SIGN_UNKNOWN, SIGN_STABLE, SIGN_UNSTABLE = 0, 1, 2
+
+
+def _constant_sign_inputs(model, over, params, scan):
+    """``(lq, shifted)`` of :func:`_laurent_shifted`, or None where it is None,
+    a scan value is ``<= 0`` or ``c4``, ``c3``, ``c1`` or ``c0`` is
+    structurally zero (never certified)."""
+    shifted = _laurent_shifted(model, over, params, scan)
+    if shifted is None:
+        return None
+    lq, shifted, values = shifted
+    if values.min() <= 0 or not all(shifted[i] for i in (0, 1, 3, 4)):
+        return None
+    return lq, shifted
+
+
+def constant_sign_applies(model, over, params, scan) -> bool:
+    """Whether :func:`constant_sign` can decide anything for ``model`` over
+    ``over`` on ``scan`` (its structure only; ``params``: any point's values,
+    e.g. the defaults)."""
+    return _constant_sign_inputs(model, over, params, scan) is not None
+
+
+def constant_sign(model, over, scan, params):
+    """Per-point kernel: int8 :data:`SIGN_STABLE` / :data:`SIGN_UNSTABLE`
+    where the Laurent scan's test (the quartic shifted by the point's one
+    constant ``s``, see :func:`_laurent_classifier`) provably gives the same
+    answer at every ``x > 0``, so the scan and its refinement can be skipped;
+    :data:`SIGN_UNKNOWN` elsewhere.
+
+    Proof, where it decides. ``c4`` has one sign and ``c0, c1, c3`` (times
+    it) only positive Laurent coefficients, each beyond ``BAND_FACTOR``
+    times its rounding bound (:meth:`quartic_laurent.LaurentQuartic.rounding`):
+    every ``c_i(x) > 0`` for ``x > 0``, so the test says stable exactly where
+    ``H3(x) > 0``. ``H3``, expanded into one Laurent polynomial
+    (:class:`quartic_laurent.LaurentHurwitz`), has every coefficient of one
+    sign beyond ``BAND_FACTOR`` times its bound (or exactly zero, all its
+    terms zero): no sign change, so by Descartes' rule no root with ``x >
+    0``, and ``H3`` has that sign everywhere. Random von Wagner points over
+    ``Omega`` in 1e-2..1e4: about half (all stable ones; the rest have 2
+    sign changes and an unstable window). ~1/8 of the scan kernel's cost.
+    """
+    inputs = _constant_sign_inputs(model, over, params, scan)
+    if inputs is None:
+        return jnp.int8(SIGN_UNKNOWN)
+    lq, shifted = inputs
+    eps, band = quartic._EPS, quartic.BAND_FACTOR
+    rounding = lq.rounding()
+    sign = jnp.where(next(iter(shifted[0].values()))[0] < 0, -1.0, 1.0)
+    signed = tuple({k: (sign * v, b) for k, (v, b) in c.items()} for c in shifted)
+
+    def positive(c):  # every term above its band or exactly zero, one above
+        above = [v > band * rounding * eps * b for v, b in c.values()]
+        exact = [a | (b == 0) for a, (_, b) in zip(above, c.values())]
+        return jnp.all(jnp.stack(exact)) & jnp.any(jnp.stack(above))
+
+    certified = positive(signed[0]) & positive(signed[1]) & positive(signed[3]) & positive(signed[4])
+    hl = quartic_laurent.hurwitz_laurent(signed, rounding)
+    limit = band * hl.coefficient_rounding * eps
+    plus = [hl.values[k] > limit * hl.sums[k] for k in hl.powers]
+    minus = [hl.values[k] < -limit * hl.sums[k] for k in hl.powers]
+    zero = [hl.sums[k] == 0 for k in hl.powers]
+    all_plus = jnp.all(jnp.stack([p | z for p, z in zip(plus, zero)])) & jnp.any(jnp.stack(plus))
+    all_minus = jnp.all(jnp.stack([m | z for m, z in zip(minus, zero)])) & jnp.any(jnp.stack(minus))
+    code = jnp.where(certified & all_plus, SIGN_STABLE, jnp.where(certified & all_minus, SIGN_UNSTABLE, SIGN_UNKNOWN))
+    return code.astype(jnp.int8)

@@ -41,7 +41,7 @@ import numpy as np
 
 from squealjax.models.laurent import Laurent
 
-__all__ = ["LaurentQuartic", "laurent_quartic", "power_values", "powers_table"]
+__all__ = ["LaurentHurwitz", "LaurentQuartic", "hurwitz_laurent", "laurent_quartic", "power_values", "powers_table"]
 
 def _products(plus, minus):
     """``{power: (value, abs_sum)}`` of ``sum(x*y for plus) - sum(x*y for minus)``
@@ -150,6 +150,75 @@ def power_values(x, powers):
             v = v * base
         out[k] = v
     return out
+
+
+def _times(p, q):
+    """``{power: (value, abs_sum, terms)}`` of the product of two such Laurent
+    polynomials; ``terms``: elementary products summed into the coefficient."""
+    out: dict[int, tuple] = {}
+    for j, (a, am, an) in p.items():
+        for k, (b, bm, bn) in q.items():
+            t = (a * b, am * bm, an * bn)
+            out[j + k] = (out[j + k][0] + t[0], out[j + k][1] + t[1], out[j + k][2] + t[2]) if j + k in out else t
+    return out
+
+
+class LaurentHurwitz:
+    """``H3 = c3 c2 c1 - c4 c1^2 - c3^2 c0`` of a shifted Laurent quartic as
+    one Laurent polynomial ``sum_k h_k x^k``, with rigorous error bounds.
+
+    Attributes:
+        values: ``{k: h_k}``.
+        sums: ``{k: T_k}``, the sum of the magnitudes (abs-sums) of the
+            elementary products that make ``h_k``; ``T_k = 0`` only where
+            every one of them is an exact zero.
+        coefficient_rounding: ``h_k`` is within ``coefficient_rounding * eps
+            * T_k`` of the exact ``H3``'s coefficient (first order).
+        evaluation_rounding: the direct sum ``sum_k h_k x^k`` is within
+            ``evaluation_rounding * eps * sum_k T_k |x|^k`` of the exact
+            ``H3(x)`` (first order).
+
+    Rounding. Each ``c_ik`` is within ``r eps S_ik`` of the exact one
+    (``r`` = :meth:`LaurentQuartic.rounding`, which also counts an
+    evaluation at ``x`` and so covers the coefficients alone), so a product
+    of three is within ``3 r eps`` of its magnitude, plus 2 for its own two
+    multiplications; the nested sums of a coefficient's ``N_k`` elementary
+    products add at most ``N_k - 1`` roundings to each, and the two
+    subtractions of the three products 2: ``3 r + N + 3`` with ``N`` the
+    largest ``N_k``. Evaluating at ``x`` (as :func:`power_values`: ``|k|``
+    roundings for ``x^k``, one for the product, ``K - 1`` for the sum over
+    ``K`` powers) adds ``max |k| + K`` relative to ``sum_k |h_k| |x|^k <=
+    sum_k T_k |x|^k`` (to first order).
+    """
+
+    def __init__(self, shifted, rounding: float):
+        c4, c3, c2, c1, c0 = ({k: (v, b, 1) for k, (v, b) in c.items()} for c in shifted)
+        parts = [(1.0, _times(_times(c3, c2), c1)), (-1.0, _times(_times(c4, c1), c1)),
+                 (-1.0, _times(_times(c3, c3), c0))]
+        values: dict[int, object] = {}
+        sums: dict[int, object] = {}
+        count: dict[int, int] = {}
+        for sign, part in parts:
+            for k, (v, b, n) in part.items():
+                v = v if sign > 0 else -v
+                values[k] = values[k] + v if k in values else v
+                sums[k] = sums[k] + b if k in sums else b
+                count[k] = count.get(k, 0) + n
+        self.values, self.sums = values, sums
+        self.coefficient_rounding = float(3 * rounding + max(count.values(), default=0) + 3)
+        powers = self.powers
+        self.evaluation_rounding = self.coefficient_rounding + max((abs(k) for k in powers), default=0) + len(powers)
+
+    @property
+    def powers(self) -> tuple[int, ...]:
+        return tuple(sorted(self.values))
+
+
+def hurwitz_laurent(shifted, rounding: float) -> LaurentHurwitz:
+    """:class:`LaurentHurwitz` of :meth:`LaurentQuartic.shifted`'s ``(c4, ..., c0)``
+    (with ``rounding`` = :meth:`LaurentQuartic.rounding`); ``c4`` must be
+    positive (multiply every ``c_i``'s values by its sign first)."""
+    return LaurentHurwitz(shifted, rounding)
 
 
 def laurent_quartic(model, over, params) -> LaurentQuartic | None:
