@@ -517,8 +517,9 @@ def test_constant_sign_agrees_with_the_scan_and_the_lapack_search():
     assert (status[unstable] == sj.Status.UNSTABLE_AT_LO).all() and (changes[unstable] == 0).all()
     assert (fallback[stable | unstable] == critical_hurwitz.FALLBACK_NONE).all()
     fast = sj.critical_result(mdl, "Omega", 1e-2, 1e4, **p)
-    np.testing.assert_array_equal(fast.status, status)  # the scan kernel alone, before any later pass
-    keep = fallback == critical_hurwitz.FALLBACK_NONE
+    keep = fallback == critical_hurwitz.FALLBACK_NONE  # the rest: later passes answer
+    assert keep.mean() > 0.9
+    np.testing.assert_array_equal(fast.status[keep], status[keep])
     np.testing.assert_array_equal(fast.value[keep], value[keep])
     np.testing.assert_array_equal(fast.changes[keep], changes[keep])
     ref = sj.Options(method="eigenvalues").critical_result(mdl, "Omega", 1e-2, 1e4,
@@ -529,8 +530,11 @@ def test_constant_sign_agrees_with_the_scan_and_the_lapack_search():
 
 def test_constant_sign_applies_only_where_its_proof_does():
     mdl = model("vonwagner")
-    values, _ = mdl.resolve({}, exclude=("Omega",))
-    assert critical_hurwitz.constant_sign_applies(mdl, "Omega", values, (1.0, 2.0))
-    assert not critical_hurwitz.constant_sign_applies(mdl, "Omega", values, (0.0, 2.0))  # 1/Omega at 0
-    shin, _ = model("shin").resolve({}, exclude=("N",))
-    assert not critical_hurwitz.constant_sign_applies(model("shin"), "N", shin, (0.0, 2.0))  # x <= 0
+    assert critical_hurwitz.constant_sign_applies(mdl, "Omega", (1.0, 2.0))
+    assert not critical_hurwitz.constant_sign_applies(mdl, "Omega", (0.0, 2.0))  # 1/Omega at 0
+    assert not critical_hurwitz.constant_sign_applies(model("shin"), "N", (0.0, 2.0))  # x <= 0 (Descartes)
+    assert critical_hurwitz.constant_sign_applies(model("shin"), "N", (1.0, 2.0))
+    # the kernel agrees: where it does not apply, it decides nothing
+    values, shape = mdl.resolve({}, exclude=("Omega",))
+    code = batching.evaluate(critical_hurwitz.constant_sign, (mdl, "Omega", (0.0, 2.0)), values, shape, 8)
+    assert int(np.asarray(code)) == critical_hurwitz.SIGN_UNKNOWN

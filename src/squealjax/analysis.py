@@ -301,7 +301,7 @@ class Options:
             # it cannot vouch for (rounding band, ill-conditioned crossings)
             # are searched again with the tiered indicator, as before.
             fast = (mdl, over, scan, log, self.search.rtol)
-            value, status, changes, fallback = self._critical_fast(mdl, over, scan, lo, fast, values, shape)
+            value, status, changes, fallback = self._critical_fast(mdl, over, scan, fast, values, shape)
             slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
             if slow.size:  # slow crossings: the same kernel with more ITP steps
                 v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
@@ -317,7 +317,7 @@ class Options:
         value, status, changes = (x.reshape(shape) for x in (value, status, changes))
         return CriticalResult(value, status, changes, over, lo, hi)
 
-    def _critical_fast(self, mdl, over, scan, lo, fast, values, shape):
+    def _critical_fast(self, mdl, over, scan, fast, values, shape):
         """The two-DOF fast search's first pass: flat ``(value, status,
         changes, fallback)`` arrays (fresh: the later passes write into them).
         Where :func:`critical_hurwitz.constant_sign` proves a point's sign
@@ -326,7 +326,7 @@ class Options:
         kernel runs on the rest."""
         n = math.prod(shape)
         args = (values, shape, self.chunk_size)
-        if critical_hurwitz.constant_sign_applies(mdl, over, mdl.resolve({}, exclude=(over,))[0], scan):
+        if critical_hurwitz.constant_sign_applies(mdl, over, scan):
             sign = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, over, scan), *args, spread=True,
                                                 size_growth=batching.CHEAP_SIZE_GROWTH)).reshape(-1)
             rest = np.flatnonzero(sign == critical_hurwitz.SIGN_UNKNOWN)

@@ -267,7 +267,10 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     cvalues, cshape = sj.model("vonwagner").resolve(cpoints, exclude=("Omega",))
     with jax.enable_x64(True):
         flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz, critical_static(), cvalues, cshape)[3]
-    fallback_share = float(np.mean(flags != critical_hurwitz.FALLBACK_NONE))
+        codes = batching.evaluate(critical_hurwitz.constant_sign, critical_static()[:3], cvalues, cshape)
+    scanned_share = float(np.mean(np.asarray(codes) == critical_hurwitz.SIGN_UNKNOWN))
+    fallback_share = float(np.mean(flags[np.asarray(codes) == critical_hurwitz.SIGN_UNKNOWN]
+                                   != critical_hurwitz.FALLBACK_NONE)) * scanned_share
     a, b = res.value[:n_crit_ref], ref_res.value
     both = np.isfinite(a) & np.isfinite(b)
     rel = float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both]))) if both.any() else 0.0
@@ -275,8 +278,9 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
         accuracy={"max_rel_diff_vs_eigenvalues": rel,
                   "status_disagreements": int(np.sum(res.status[:n_crit_ref] != ref_res.status)),
                   "compared_points": int(n_crit_ref)},
-        note="scan 128 + ITP on the shifted Hurwitz value, rtol 1e-12, lo=1e-2, hi=1e4 "
-        f"(fallback to the tiered search: {fallback_share:.2%} of points)")
+        note="constant-sign pre-pass (Descartes on the expanded H3), then scan 128 + ITP on the shifted "
+        f"Hurwitz value on the rest, rtol 1e-12, lo=1e-2, hi=1e4 (scanned: {scanned_share:.2%} of points; "
+        f"fallback to the tiered search: {fallback_share:.2%})")
     # the same on a smaller call: each call's later passes (the slow crossings'
     # second ITP pass, the reference search on the few flagged points) take
     # a few ms however many points it has
@@ -304,7 +308,8 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 KERNELS_ALONE = {
     "stability": "quartic.hurwitz_class (tier 1)",
     "eigenvalues": "pair_roots.eigenvalues",
-    "critical": "critical_hurwitz.critical_point_hurwitz (Omega in 1e-2..1e4, default search: 128 values, rtol 1e-12)",
+    "critical": "critical_hurwitz.constant_sign on every point + critical_point_hurwitz (Omega in 1e-2..1e4, "
+                "default search: 128 values, rtol 1e-12) on the share it leaves",
 }
 
 
@@ -335,14 +340,36 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
 
     mdl = sj.model("vonwagner")
     if kind == "critical":
-        point_fn, static, looped = critical_hurwitz.critical_point_hurwitz, critical_static(), False
-        values, _ = mdl.resolve({k: v for k, v in points.items() if k != "Omega"}, exclude=("Omega",))
-        chunk = batching.DEFAULT_CHUNK_SIZE
+        # the API's two programs: the constant-sign pre-pass on every point,
+        # the scan kernel on the points it leaves (timed here on all, the
+        # same code for every point under vmap)
+        values, shape = mdl.resolve({k: v for k, v in points.items() if k != "Omega"}, exclude=("Omega",))
+        static = critical_static()
+        scan = _program_alone(critical_hurwitz.critical_point_hurwitz, static, False, values,
+                              batching.DEFAULT_CHUNK_SIZE, reps)
+        sign = _program_alone(critical_hurwitz.constant_sign, static[:3], False, values,
+                              batching.DEFAULT_CHUNK_SIZE, reps)
+        with jax.enable_x64(True):
+            codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, static[:3], values, shape))
+        rest = float(np.mean(codes == critical_hurwitz.SIGN_UNKNOWN))
+        per_point = 1.0 / sign["points_per_s"] + rest / scan["points_per_s"]
+        return {**scan, "first_s": scan["first_s"] + sign["first_s"], "best_s": scan["points"] * per_point,
+                "points_per_s": 1.0 / per_point, "scan_kernel_points_per_s": scan["points_per_s"],
+                "constant_sign_points_per_s": sign["points_per_s"], "scanned_share": rest}
     else:
         point_fn = quartic.hurwitz_class if kind == "stability" else pair_roots.eigenvalues
         static, looped = (mdl,), True
         values, _ = mdl.resolve(points)
         chunk = batching.CLASSIFICATION_CHUNK_SIZE if kind == "stability" else batching.DEFAULT_CHUNK_SIZE
+    return _program_alone(point_fn, static, looped, values, chunk, reps)
+
+
+def _program_alone(point_fn, static, looped, values, chunk, reps) -> dict:
+    """:func:`kernel_alone`'s measurement of one per-point kernel on resolved ``values``."""
+    import jax
+
+    from squealjax.kernels import batching
+
     n = next(v.size for v in values.values() if v.ndim)
     chunk = min(chunk, n)
     names = tuple(sorted(k for k, v in values.items() if v.ndim))
