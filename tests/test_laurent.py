@@ -467,7 +467,7 @@ def test_expanded_hurwitz_is_within_its_bound_of_the_exact_expansion():
     for rounding, shifted in _shifted_at_points("vonwagner", "Omega", p, scan):
         sign = -1.0 if next(iter(shifted[0].values()))[0] < 0 else 1.0
         signed = tuple({k: (sign * v, b) for k, (v, b) in c.items()} for c in shifted)
-        hl = quartic_laurent.hurwitz_laurent(signed, rounding)
+        hl = quartic_laurent.LaurentHurwitz(signed, rounding)
         exact = {}
 
         def mul(a, b):

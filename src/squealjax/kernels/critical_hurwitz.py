@@ -476,17 +476,21 @@ def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
 SIGN_UNKNOWN, SIGN_STABLE, SIGN_UNSTABLE = 0, 1, 2
 
 
+def _certifiable(shifted, values) -> bool:
+    """Whether :func:`constant_sign`'s proof can hold on these scan values
+    for shifted coefficients of this structure: every value ``> 0``
+    (Descartes counts positive roots) and ``c4``, ``c3``, ``c1``, ``c0`` not
+    structurally zero."""
+    return float(np.min(values)) > 0 and all(shifted[i] for i in (0, 1, 3, 4))
+
+
 def _constant_sign_inputs(model, over, params, scan):
-    """``(lq, shifted)`` of :func:`_laurent_shifted`, or None where it is None,
-    a scan value is ``<= 0`` or ``c4``, ``c3``, ``c1`` or ``c0`` is
-    structurally zero (never certified)."""
+    """``(lq, shifted)`` of :func:`_laurent_shifted`, or None where it is None
+    or not :func:`_certifiable`."""
     shifted = _laurent_shifted(model, over, params, scan)
-    if shifted is None:
+    if shifted is None or not _certifiable(shifted[1], shifted[2]):
         return None
-    lq, shifted, values = shifted
-    if values.min() <= 0 or not all(shifted[i] for i in (0, 1, 3, 4)):
-        return None
-    return lq, shifted
+    return shifted[:2]
 
 
 @functools.lru_cache(maxsize=256)
@@ -496,10 +500,8 @@ def constant_sign_applies(model, over: str, scan: tuple[float, ...]) -> bool:
     scan value is ``> 0`` and ``c4, c3, c1, c0`` are not structurally zero.
     The structure only (read at the model's defaults, in Python: cached, as
     the API asks at every call)."""
-    if min(scan) <= 0:
-        return False
     lq = quartic_laurent.laurent_quartic(model, over, model.resolve({}, exclude=(over,))[0])
-    return lq is not None and all(lq.shifted(1.0)[i] for i in (0, 1, 3, 4))
+    return lq is not None and _certifiable(lq.shifted(1.0), scan)
 
 
 def constant_sign(model, over, scan, params):
@@ -537,7 +539,7 @@ def constant_sign(model, over, scan, params):
         return jnp.all(jnp.stack(exact)) & jnp.any(jnp.stack(above))
 
     certified = positive(signed[0]) & positive(signed[1]) & positive(signed[3]) & positive(signed[4])
-    hl = quartic_laurent.hurwitz_laurent(signed, rounding)
+    hl = quartic_laurent.LaurentHurwitz(signed, rounding)
     limit = band * hl.coefficient_rounding * eps
     plus = [hl.values[k] > limit * hl.sums[k] for k in hl.powers]
     minus = [hl.values[k] < -limit * hl.sums[k] for k in hl.powers]

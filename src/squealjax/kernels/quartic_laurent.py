@@ -41,7 +41,7 @@ import numpy as np
 
 from squealjax.models.laurent import Laurent
 
-__all__ = ["LaurentHurwitz", "LaurentQuartic", "hurwitz_laurent", "laurent_quartic", "power_values", "powers_table"]
+__all__ = ["LaurentHurwitz", "LaurentQuartic", "laurent_quartic", "power_values", "powers_table"]
 
 def _products(plus, minus):
     """``{power: (value, abs_sum)}`` of ``sum(x*y for plus) - sum(x*y for minus)``
@@ -189,6 +189,11 @@ class LaurentHurwitz:
     roundings for ``x^k``, one for the product, ``K - 1`` for the sum over
     ``K`` powers) adds ``max |k| + K`` relative to ``sum_k |h_k| |x|^k <=
     sum_k T_k |x|^k`` (to first order).
+
+    Args:
+        shifted: :meth:`LaurentQuartic.shifted`'s ``(c4, ..., c0)`` with ``c4``
+            positive (every ``c_i``'s values times ``c4``'s sign).
+        rounding: :meth:`LaurentQuartic.rounding`.
     """
 
     def __init__(self, shifted, rounding: float):
@@ -212,13 +217,6 @@ class LaurentHurwitz:
     @property
     def powers(self) -> tuple[int, ...]:
         return tuple(sorted(self.values))
-
-
-def hurwitz_laurent(shifted, rounding: float) -> LaurentHurwitz:
-    """:class:`LaurentHurwitz` of :meth:`LaurentQuartic.shifted`'s ``(c4, ..., c0)``
-    (with ``rounding`` = :meth:`LaurentQuartic.rounding`); ``c4`` must be
-    positive (multiply every ``c_i``'s values by its sign first)."""
-    return LaurentHurwitz(shifted, rounding)
 
 
 def laurent_quartic(model, over, params) -> LaurentQuartic | None:
