@@ -538,4 +538,3 @@ def test_constant_sign_applies_only_where_its_proof_does():
     values, shape = mdl.resolve({}, exclude=("Omega",))
     code = batching.evaluate(critical_hurwitz.constant_sign, (mdl, "Omega", (0.0, 2.0)), values, shape, 8)
     assert int(np.asarray(code)) == critical_hurwitz.SIGN_UNKNOWN
-
