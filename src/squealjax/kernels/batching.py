@@ -453,7 +453,9 @@ def evaluate(
             LAPACK kernels (``eig``, ...) split their batch over XLA's
             intra-op thread pool and wait for it, so two of them running at
             once on two devices can hold every pool thread while waiting
-            (observed: ``dgeev`` on a 2-thread pool, a deadlock).
+            (observed: ``dgeev`` on a 2-thread pool, a deadlock; the same
+            holds for two LAPACK calls of one program, which
+            :mod:`squealjax.kernels.lapack_order` keeps in a chain).
             ``tests/test_devices.py`` checks the spread kernels' jaxprs.
         min_chunk: pad a call of fewer points to this many (at most
             ``chunk_size``): a cheap kernel's fallback passes on a few

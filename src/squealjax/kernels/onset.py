@@ -20,6 +20,8 @@ import enum
 import jax
 import jax.numpy as jnp
 
+from squealjax.kernels import state
+from squealjax.kernels.lapack_order import after
 from squealjax.kernels.pointwise import Indicator, Params, state_matrix
 from squealjax.kernels.critical import Status
 from squealjax.models import Model
@@ -97,10 +99,19 @@ def hopf_point(
     c = jnp.where(crossing, values[0], scan[0])
     critical = jnp.where(crossing, c, jnp.where(status == Status.UNSTABLE_AT_LO, scan[0], jnp.nan))
 
-    def A_of(x):
-        return state_matrix(model, {**params, over: x})
+    # Every LAPACK call below in a chain after the search's own
+    # (squealjax.kernels.lapack_order): the parameters after the search (M
+    # may not depend on `over`, so its LU would otherwise run beside it), the
+    # state matrix and its derivative from one solve, the eigenproblem at hi
+    # after the crossing's.
+    later = after(params, c)
 
-    A, dA = jax.jvp(A_of, (c,), (jnp.ones_like(c),))
+    def matrices(x):
+        return model.build({**later, over: x})
+
+    (M, D, K), (dM, dD, dK) = jax.jvp(matrices, (c,), (jnp.ones_like(c),))
+    A, dA = state.state_matrix_tangents(M, D, K, dM[None], dD[None], dK[None])
+    dA = dA[0]
     lam, left, right = jax.lax.linalg.eig(A, compute_left_eigenvectors=True, compute_right_eigenvectors=True)
     k = jnp.argmax(jnp.where(lam.imag >= 0, lam.real, -jnp.inf))  # of a pair, the upper member
     lam_c, x, y = lam[k], right[:, k], left[:, k]
@@ -114,7 +125,7 @@ def hopf_point(
         crossing, jnp.where(gap < COUPLING_GAP, Mechanism.MODE_COUPLING, Mechanism.NEGATIVE_DAMPING), Mechanism.NONE
     ).astype(jnp.int8)
 
-    lam_hi = jnp.linalg.eigvals(A_of(scan[-1]))
+    lam_hi = jnp.linalg.eigvals(state_matrix(model, {**later, over: after(scan[-1], lam)}))
     top = lam_hi[jnp.argmax(lam_hi.real)]
     nan = jnp.nan
     return {

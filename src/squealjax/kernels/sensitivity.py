@@ -16,9 +16,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from squealjax.kernels import quartic
+from squealjax.kernels import quartic, state
 from squealjax.kernels.critical import Status, critical_point
-from squealjax.kernels.pointwise import Indicator, Params, state_matrix
+from squealjax.kernels.lapack_order import after
+from squealjax.kernels.pointwise import Indicator, Params
 from squealjax.models import Model
 
 
@@ -52,13 +53,19 @@ def sensitivity_point(
     crossing = status == Status.CROSSING
     c = jnp.where(crossing, value, scan[0])
     names = (over,) + tuple(wrt)
-    base = jnp.stack([c] + [params[p] for p in wrt])
+    # LAPACK calls in a chain (squealjax.kernels.lapack_order): the
+    # parameters after the search (M may not depend on `over`, so its LU
+    # would otherwise run beside the search's), the state matrix and its
+    # derivatives from one solve, then the eigenproblem
+    later = after(params, c)
+    base = jnp.stack([c] + [later[p] for p in wrt])
 
-    def A_of(v):
-        return state_matrix(model, {**params, **{n: v[i] for i, n in enumerate(names)}})
+    def matrices(v):
+        return model.build({**later, **{n: v[i] for i, n in enumerate(names)}})
 
-    A = A_of(base)
-    dAs = jax.vmap(lambda e: jax.jvp(A_of, (base,), (e,))[1])(jnp.eye(len(names), dtype=base.dtype))
+    (M, D, K), tangent = jax.linearize(matrices, base)
+    dMs, dDs, dKs = jax.vmap(tangent)(jnp.eye(len(names), dtype=base.dtype))
+    A, dAs = state.state_matrix_tangents(M, D, K, dMs, dDs, dKs)
     _, dlam = eigenvalue_derivatives(A, dAs)
     g = dlam.real
     derivatives = -g[1:] / g[0]

@@ -43,10 +43,49 @@ def state_matrix(M: jnp.ndarray, D: jnp.ndarray, K: jnp.ndarray) -> jnp.ndarray:
     n = M.shape[-1]
     batch = jnp.broadcast_shapes(M.shape[:-2], D.shape[:-2], K.shape[:-2])
     M, D, K = (jnp.broadcast_to(X, batch + (n, n)) for X in (M, D, K))
-    minv_k = jnp.linalg.solve(M, K)
-    minv_d = jnp.linalg.solve(M, D)
-    zeros = jnp.zeros(batch + (n, n), dtype=minv_k.dtype)
-    eye = jnp.broadcast_to(jnp.eye(n, dtype=minv_k.dtype), batch + (n, n))
+    # One solve for both: two would be two independent chains of LAPACK
+    # calls in one program, which can deadlock (squealjax.kernels.lapack_order).
+    minv = jnp.linalg.solve(M, jnp.concatenate([K, D], axis=-1))
+    return _assemble(minv[..., :n], minv[..., n:], identity=True)
+
+
+def state_matrix_tangents(M, D, K, dM, dD, dK) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The state matrix and its derivatives along ``q`` directions, from one solve.
+
+    Args:
+        M, D, K: float64, shape ``(n, n)`` (one point; vmap for more).
+        dM, dD, dK: their derivatives along each direction, shape ``(q, n, n)``.
+
+    Returns:
+        ``(A, dA)``: :func:`state_matrix`, shape ``(2n, 2n)``, and its
+        derivatives, shape ``(q, 2n, 2n)``, from ``d(M^-1 B) = M^-1 dB -
+        (M^-1 dM)(M^-1 B)``. One LAPACK solve with every right-hand side,
+        where ``jax.jvp`` through :func:`state_matrix` solves for the
+        tangents apart from the values (independent LAPACK calls where ``M``
+        does not depend on the direction: see squealjax.kernels.lapack_order).
+    """
+    n, q = M.shape[-1], dM.shape[0]
+
+    def columns(X):  # (q, n, n) -> (n, q n): the q blocks side by side
+        return jnp.moveaxis(X, 0, -2).reshape(n, q * n)
+
+    def blocks(Y):  # (n, q n) -> (q, n, n)
+        return jnp.moveaxis(Y.reshape(n, q, n), -2, 0)
+
+    rhs = jnp.concatenate([K, D, columns(dK), columns(dD), columns(dM)], axis=-1)
+    X = jnp.linalg.solve(M, rhs)
+    minv_k, minv_d = X[:, :n], X[:, n : 2 * n]
+    s_dk, s_dd, s_dm = (blocks(X[:, 2 * n + j * q * n : 2 * n + (j + 1) * q * n]) for j in range(3))
+    d_minv_k = s_dk - s_dm @ minv_k
+    d_minv_d = s_dd - s_dm @ minv_d
+    return _assemble(minv_k, minv_d, identity=True), _assemble(d_minv_k, d_minv_d, identity=False)
+
+
+def _assemble(minv_k: jnp.ndarray, minv_d: jnp.ndarray, identity: bool) -> jnp.ndarray:
+    """``[[0, I], [-minv_k, -minv_d]]`` (``I`` zero unless ``identity``), shape ``(..., 2n, 2n)``."""
+    n = minv_k.shape[-1]
+    zeros = jnp.zeros(minv_k.shape, dtype=minv_k.dtype)
+    eye = jnp.broadcast_to(jnp.eye(n, dtype=minv_k.dtype), minv_k.shape) if identity else zeros
     top = jnp.concatenate([zeros, eye], axis=-1)
     bottom = jnp.concatenate([-minv_k, -minv_d], axis=-1)
     return jnp.concatenate([top, bottom], axis=-2)
