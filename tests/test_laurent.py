@@ -538,3 +538,27 @@ def test_constant_sign_applies_only_where_its_proof_does():
     values, shape = mdl.resolve({}, exclude=("Omega",))
     code = batching.evaluate(critical_hurwitz.constant_sign, (mdl, "Omega", (0.0, 2.0)), values, shape, 8)
     assert int(np.asarray(code)) == critical_hurwitz.SIGN_UNKNOWN
+
+
+@pytest.mark.parametrize("name, over, lo, hi", [
+    ("vonwagner", "k", 1e5, 1e8), ("vonwagner", "N0", 10.0, 3e4), ("vonwagner", "r", 0.05, 0.3),
+    ("popp", "mu", 1e-3, 2.0), ("popp-preload", "mu", 1e-3, 2.0),
+])
+def test_constant_sign_prepass_on_other_parameters_matches_the_lapack_search(name, over, lo, hi):
+    # the pre-pass decides part of these points (some unstable over the
+    # whole range, for N0), and the API's answers equal LAPACK's search
+    mdl = model(name)
+    rng = np.random.default_rng(23)
+    p = R.random_params(name, rng, 256, exclude=(over,))
+    scan = tuple(float(x) for x in sj.Search().scan(lo, hi))
+    assert critical_hurwitz.constant_sign_applies(mdl, over, scan)
+    values, shape = mdl.resolve(p, exclude=(over,))
+    code = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, over, scan), values, shape, 256))
+    assert (code != critical_hurwitz.SIGN_UNKNOWN).sum() >= 4
+    fast = sj.critical_result(mdl, over, lo, hi, **p)
+    ref = sj.Options(method="eigenvalues").critical_result(mdl, over, lo, hi, **p)
+    np.testing.assert_array_equal(fast.status, ref.status)
+    np.testing.assert_array_equal(fast.changes, ref.changes)
+    crossing = fast.status == sj.Status.CROSSING
+    np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
+    np.testing.assert_array_equal(np.isnan(fast.value), np.isnan(ref.value))
