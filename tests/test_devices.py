@@ -131,6 +131,27 @@ SHARED_OUT = textwrap.dedent(
 )
 
 
+def test_a_call_is_split_over_the_devices_only_into_a_few_chunks(monkeypatch):
+    from squealjax.kernels import batching
+
+    monkeypatch.setattr(batching, "compute_devices", lambda: ["cpu:0", "cpu:1"])
+    growth, cap = batching.CHEAP_SIZE_GROWTH, batching.MAX_SPLIT_CHUNKS_PER_DEVICE
+    stability, critical = batching.CLASSIFICATION_CHUNK_SIZE, batching.DEFAULT_CHUNK_SIZE
+    for total, chunk_size, expected in [
+        (batching.SPLIT_MIN - 1, stability, 65536),  # below SPLIT_MIN: one chunk
+        (12000, stability, 4096), (16384, stability, 4096),  # 3 and 4 chunks: split
+        (16385, stability, 65536), (65536, stability, 65536),  # 5 and 16 chunks: one instead
+        (16384, critical, 16384), (10000, critical, 16384),  # 16 and 10 chunks of 1024: one instead
+        (10 * stability + 1, stability, stability),  # more than one chunk: untouched
+    ]:
+        size = batching._chunk_length(total, chunk_size, 1, growth, True)
+        assert size == expected, (total, chunk_size, size)
+        assert -(-total // size) == 1 or -(-total // size) <= 2 * cap or total > chunk_size
+        # one device, or a kernel that is not spread: never split
+        assert batching._chunk_length(total, chunk_size, 1, growth, False) == min(
+            batching.padded_size(total, chunk_size, growth), chunk_size)
+
+
 def test_one_chunk_of_many_points_is_shared_out():
     # in a process of two devices (the tests' own processes have one each, see conftest.py)
     proc = subprocess.run([sys.executable, "-c", SHARED_OUT], env={**os.environ, ENV: "2"}, capture_output=True,

@@ -156,6 +156,20 @@ LANES = 32
 SPLIT_MIN = 8192
 
 
+#: A call split as :data:`SPLIT_MIN` says is split only where that makes
+#: at most this many chunks per device; else it stays one chunk on one
+#: device. A chunk costs ~0.2 ms of dispatching and collecting, more than
+#: the cheap kernels' compute on a few thousand points, and the ladder of
+#: lengths (``size_growth`` 16) can make many small chunks of one chunk's
+#: worth: 16 of 4096 for 65536 points. Measured on 2 devices, alternating
+#: in one process (median ms, one chunk against the split): is_stable on
+#: 65536 points 3.7 against 6.6, on 40000 2.5 against 3.2; eigenvalues on
+#: 16384 3.0 against 6.0; critical speeds on 16384 12.8 against 16.0; no
+#: call slower (12000 to 100000 points). Splits into a few chunks (is_stable
+#: on 8192-16384 points: 2-4 of 4096) are kept.
+MAX_SPLIT_CHUNKS_PER_DEVICE = 2
+
+
 #: ``size_growth`` of :func:`evaluate` for cheap kernels (a microsecond a
 #: point or less): a call below one chunk is padded to the next of 16, 256,
 #: 4096, ... points (at most the chunk size), so a kernel is compiled for at
@@ -350,10 +364,12 @@ def _chunk_length(total: int, chunk_size: int, min_chunk: int, size_growth: int,
         # one chunk's worth, but enough to share out: a chunk per device, or
         # where the next length holds them all, several of the length below
         # (so the lengths stay those of size_growth's ladder)
-        size = padded_size(-(-total // ndev), chunk_size, size_growth)
-        if size >= total:
-            size //= size_growth
-        size = max(size, min(min_chunk, chunk_size))
+        split = padded_size(-(-total // ndev), chunk_size, size_growth)
+        if split >= total:
+            split //= size_growth
+        split = max(split, min(min_chunk, chunk_size))
+        if -(-total // split) <= MAX_SPLIT_CHUNKS_PER_DEVICE * ndev:
+            size = split
     return size
 
 
