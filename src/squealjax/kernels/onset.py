@@ -9,7 +9,8 @@ shapes, no raising). At the first destabilising change ``c`` the eigenvalue
 with the largest real part is the crossing one; its derivative follows from
 first-order perturbation theory, ``d lambda = y^H (dA) x / (y^H x)`` with
 ``x``, ``y`` its right and left eigenvectors and ``dA`` the derivative of the
-state matrix along ``over`` (forward-mode autodiff), so no finite difference
+state matrix along ``over`` (forward-mode autodiff of M, D, K, then
+:func:`squealjax.kernels.state.state_matrix_tangents`), so no finite difference
 is involved.
 """
 
