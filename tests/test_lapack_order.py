@@ -98,6 +98,8 @@ def test_state_matrix_tangents_equal_forward_mode_through_the_solve():
 SCRIPT = textwrap.dedent("""
     import numpy as np
     import squealjax as sj
+    from squealjax.derivatives import sensitivity_with
+    from squealjax.onset import hopf_with
     rng = np.random.default_rng(0)
     eig = sj.Options(method="eigenvalues")
     sj.register(sj.Model(
@@ -119,6 +121,8 @@ SCRIPT = textwrap.dedent("""
         sj.critical_result(name, over, lo, hi, **params); eig.critical_result(name, over, lo, hi, **params)
         sj.hopf(name, over, lo, hi, **params)
         sj.sensitivity(name, over, lo, hi, wrt=(next(iter(params)),), **params)
+        hopf_with(eig, name, over, lo, hi, params)
+        sensitivity_with(eig, name, over, lo, hi, (next(iter(params)),), params)
     sj.branches("vonwagner", "Omega", np.linspace(1.0, 100.0, 8))
     sj.verify("vonwagner", over="Omega", at=30.0)
 """)
@@ -126,8 +130,9 @@ SCRIPT = textwrap.dedent("""
 
 def test_no_program_of_the_api_has_two_lapack_calls_that_may_run_at_once(tmp_path):
     # every program compiled by the public API's LAPACK paths (eigenvalues,
-    # classification, the reference critical search, Hopf records,
-    # sensitivities, root loci, time-domain checks; 2- and 3-DOF models),
+    # classification, the reference critical search, Hopf records and
+    # sensitivities with either indicator, root loci, time-domain checks;
+    # 2- and 3-DOF models),
     # dumped by XLA itself after optimisation
     env = dict(os.environ, XLA_FLAGS=f"--xla_dump_to={tmp_path} --xla_dump_hlo_as_text",
                SQUEALJAX_CPU_DEVICES="1")
