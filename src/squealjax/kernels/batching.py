@@ -149,7 +149,8 @@ LANES = 32
 
 
 #: A spread call of at least this many points that would fit in one chunk
-#: is split into one chunk per device (e.g. ``is_stable``'s second pass on
+#: is split over the devices (where that makes at most
+#: :data:`MAX_SPLIT_CHUNKS_PER_DEVICE` chunks a device; e.g. ``is_stable``'s second pass on
 #: the ~3% of 10^6 points its first leaves open: 3.6 ms on one device).
 #: Below it, one chunk on the first device: a second device would compile
 #: the kernel's shape once more (0.3-4 s) to save a few milliseconds.
@@ -363,7 +364,8 @@ def _chunk_length(total: int, chunk_size: int, min_chunk: int, size_growth: int,
     if ndev > 1 and SPLIT_MIN <= total <= size:
         # one chunk's worth, but enough to share out: a chunk per device, or
         # where the next length holds them all, several of the length below
-        # (so the lengths stay those of size_growth's ladder)
+        # (so the lengths stay those of size_growth's ladder), unless that
+        # makes more than MAX_SPLIT_CHUNKS_PER_DEVICE a device
         split = padded_size(-(-total // ndev), chunk_size, size_growth)
         if split >= total:
             split //= size_growth
