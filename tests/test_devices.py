@@ -78,7 +78,7 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
     assert int(one["count"]) == 1 and int(two["count"]) == 2
     assert all(d == {0} for d in one["devices"].values())
     # chunks of every LAPACK-free kernel dealt out to both devices in turn ...
-    for name in ("critical_point_hurwitz", "eigenvalues_checked", "hurwitz_class_checked"):
+    for name in ("critical_point_hurwitz_h3", "eigenvalues_checked", "hurwitz_class_checked"):
         assert two["devices"][name] == {0, 1}, name
     # ... and the LAPACK reference kernel kept on one
     assert two["devices"]["eigenvalue_indicator"] == {0}
@@ -310,9 +310,11 @@ def test_spread_kernels_call_no_lapack(name):
         assert not LAPACK_PRIMITIVES & _kernel_primitives(fn, (mdl,), mdl), fn.__name__
     over = next(p for p in ("Omega", "mu", "alpha") if p in mdl.parameter_names)
     scan = tuple(float(x) for x in sj.Options().search.scan(1e-2, 1e4))
-    prims = _kernel_primitives(critical_hurwitz.critical_point_hurwitz, (mdl, over, scan, True, 1e-10), mdl,
-                               exclude=(over,))
-    assert not LAPACK_PRIMITIVES & prims
+    for fn in (critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3,
+               critical_hurwitz.constant_sign):
+        static = (mdl, over, scan) if fn is critical_hurwitz.constant_sign else (mdl, over, scan, True, 1e-10)
+        prims = _kernel_primitives(fn, static, mdl, exclude=(over,))
+        assert not LAPACK_PRIMITIVES & prims, fn.__name__
 
 
 def test_chunks_are_handed_to_jax_as_aligned_windows_or_padded_copies():
@@ -419,6 +421,31 @@ def test_scalar_parameters_over_many_points_fill_every_point():
     np.testing.assert_array_equal(batching.evaluate(kernel, (1.0,), values, (5,)), np.full(5, 3.5))
     np.testing.assert_array_equal(batching.evaluate(kernel, (1.0,), values, (), at=np.array([0, 0, 0])),
                                   np.full(3, 3.5))
+
+
+def test_points_at_indices_are_gathered_chunk_by_chunk():
+    # evaluate(at=...) takes its points chunk by chunk into aligned buffers
+    # (not all of them up front): the same results as evaluating every point
+    # and indexing, for unsorted, repeated and negative indices over several
+    # chunks, a broadcast parameter, and a clear error out of range
+    from squealjax.kernels import batching
+
+    def kernel(scale, params):
+        return scale * params["x"] + params["y"] * params["z"]
+
+    rng = np.random.default_rng(12)
+    values = {"x": rng.normal(size=(40, 25)), "y": rng.normal(size=(40, 1)), "z": np.array(0.5)}
+    whole = np.asarray(batching.evaluate(kernel, (2.0,), values, (40, 25), 64)).reshape(-1)
+    at = np.concatenate([rng.permutation(1000)[:300], [7, 7, -1, -1000]])
+    part = batching.evaluate(kernel, (2.0,), values, (40, 25), 64, at=at)
+    np.testing.assert_array_equal(part, whole[at])
+    inputs = batching._Inputs([values["x"].reshape(-1)], 64, 64, at=at)
+    arrays, offsets, n, buf = inputs.fill(256)
+    assert n == 48 and buf is not None and arrays[0].ctypes.data % batching.ALIGNMENT == 0 and offsets[0] == 0
+    np.testing.assert_array_equal(arrays[0][:n], values["x"].reshape(-1)[at[256:]])
+    assert np.all(arrays[0][n:] == arrays[0][n - 1])  # padded by the last point
+    with pytest.raises(IndexError, match="out of range for 1000 points"):
+        batching.evaluate(kernel, (2.0,), values, (40, 25), 64, at=np.array([3, 1000]))
 
 
 def test_default_device_count_is_capped_by_cores_quota_and_maximum(monkeypatch):

@@ -528,6 +528,47 @@ def test_constant_sign_agrees_with_the_scan_and_the_lapack_search():
     np.testing.assert_array_equal(ref.changes, 0)
 
 
+@pytest.mark.parametrize("name, over, lo, hi", [
+    ("vonwagner", "Omega", 1e-2, 1e4), ("vonwagner", "N0", 10.0, 3e4), ("popp", "mu", 1e-3, 2.0),
+    ("popp-preload", "mu", 1e-3, 2.0),
+])
+def test_h3_scan_answers_as_the_general_scan(name, over, lo, hi):
+    # Where constant_sign says SIGN_CHANGES (c4, c3, c1, c0 keep their signs),
+    # the scan on H3 alone gives the general scan's answers bit for bit
+    # wherever both vouch for them (only their rounding bands differ, so a
+    # point may be flagged by one and not the other: rarely); on points it
+    # does not certify (SIGN_UNKNOWN: half of Popp's), the H3 kernel flags
+    # every point for the reference search instead of answering
+    mdl = model(name)
+    rng = np.random.default_rng(24)
+    # (Popp's model over mu: 0.6% of its points are SIGN_CHANGES)
+    p = R.random_params(name, rng, 4096 if name == "popp" else 1024, exclude=(over,))
+    if name == "vonwagner":
+        p["d"][:32] = 0.0  # undamped: c3 comes from the shift alone
+    values, shape = mdl.resolve(p, exclude=(over,))
+    search = sj.Search()
+    scan = tuple(float(x) for x in search.scan(lo, hi))
+    code = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, over, scan), values, shape, 256))
+    static = (mdl, over, scan, search.is_log(lo, hi), search.rtol)
+    changes = np.flatnonzero(code == critical_hurwitz.SIGN_CHANGES)
+    assert changes.size >= 10
+    general, h3 = ([np.asarray(x) for x in batching.evaluate(fn, static, values, shape, 256, at=changes)]
+                   for fn in (critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3))
+    both = (general[3] == critical_hurwitz.FALLBACK_NONE) & (h3[3] == critical_hurwitz.FALLBACK_NONE)
+    # (Popp's preloaded crossings are mostly ill-conditioned: both flag them alike)
+    assert np.mean(general[3] != h3[3]) <= 0.01 and both.sum() >= min(20, changes.size)
+    if name == "vonwagner":  # (Popp's SIGN_CHANGES points are all stable on the range)
+        assert (general[1][both] == sj.Status.CROSSING).sum() >= 20
+    for g, h in zip(general[:3], h3[:3]):
+        np.testing.assert_array_equal(h[both], g[both])
+    unknown = np.flatnonzero(code == critical_hurwitz.SIGN_UNKNOWN)
+    if unknown.size:
+        fallback = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_h3, static, values, shape,
+                                                256, at=unknown)[3])
+        assert (fallback == critical_hurwitz.FALLBACK_REFERENCE).all()
+    assert unknown.size > 100 or name != "popp"
+
+
 def test_constant_sign_applies_only_where_its_proof_does():
     mdl = model("vonwagner")
     assert critical_hurwitz.constant_sign_applies(mdl, "Omega", (1.0, 2.0))

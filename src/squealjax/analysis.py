@@ -322,30 +322,34 @@ class Options:
         changes, fallback)`` arrays (fresh: the later passes write into them).
         Where :func:`critical_hurwitz.constant_sign` proves a point's sign
         the same at every scan value (about half of random von Wagner points:
-        ~1/12 of the scan kernel's cost a point), that is its answer; the scan
-        kernel runs on the rest."""
+        ~1/12 of the scan kernel's cost a point), that is its answer; the
+        points where it proves every condition's sign but ``H3``'s
+        (:data:`critical_hurwitz.SIGN_CHANGES`: the other half) are scanned
+        on ``H3`` alone (:func:`critical_hurwitz.critical_point_hurwitz_h3`,
+        ~0.78 of the cost), and the rest by the general scan kernel."""
         n = math.prod(shape)
         args = (values, shape, self.chunk_size)
         if critical_hurwitz.constant_sign_applies(mdl, over, scan):
             sign = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, over, scan), *args, spread=True,
                                                 size_growth=batching.CHEAP_SIZE_GROWTH)).reshape(-1)
-            rest = np.flatnonzero(sign == critical_hurwitz.SIGN_UNKNOWN)
         else:
-            sign, rest = None, None
-        if sign is None or rest.size == n:
-            out = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast, *args, spread=True,
-                                    size_growth=batching.CHEAP_SIZE_GROWTH)
-            # evaluate's outputs are fresh arrays of this call (no copy: ~14 MB for 2^20 points)
-            return tuple(np.asarray(x).reshape(-1) for x in out)
+            sign = np.full(n, critical_hurwitz.SIGN_UNKNOWN, np.int8)
+        for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
+            if (sign == code).all():
+                out = batching.evaluate(kernel, fast, *args, spread=True, size_growth=batching.CHEAP_SIZE_GROWTH)
+                # evaluate's outputs are fresh arrays of this call (no copy: ~14 MB for 2^20 points)
+                return tuple(np.asarray(x).reshape(-1) for x in out)
         unstable = sign == critical_hurwitz.SIGN_UNSTABLE
         value = np.where(unstable, float(scan[0]), np.nan)
         status = np.where(unstable, Status.UNSTABLE_AT_LO, Status.STABLE).astype(np.int8)
         changes = np.zeros(n, np.int32)
         fallback = np.full(n, critical_hurwitz.FALLBACK_NONE, np.int8)
-        if rest.size:
-            out = batching.evaluate(critical_hurwitz.critical_point_hurwitz, fast, *args, at=rest, spread=True,
-                                    size_growth=batching.CHEAP_SIZE_GROWTH)
-            value[rest], status[rest], changes[rest], fallback[rest] = out
+        for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
+            rest = np.flatnonzero(sign == code)
+            if rest.size:
+                out = batching.evaluate(kernel, fast, *args, at=rest, spread=True,
+                                        size_growth=batching.CHEAP_SIZE_GROWTH)
+                value[rest], status[rest], changes[rest], fallback[rest] = out
         return value, status, changes, fallback
 
     def critical(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> np.ndarray:

@@ -266,11 +266,16 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
         lambda: sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **sub_ref), 0)
     cvalues, cshape = sj.model("vonwagner").resolve(cpoints, exclude=("Omega",))
     with jax.enable_x64(True):
-        flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz, critical_static(), cvalues, cshape)[3]
-        codes = batching.evaluate(critical_hurwitz.constant_sign, critical_static()[:3], cvalues, cshape)
-    scanned_share = float(np.mean(np.asarray(codes) == critical_hurwitz.SIGN_UNKNOWN))
-    fallback_share = float(np.mean(flags[np.asarray(codes) == critical_hurwitz.SIGN_UNKNOWN]
-                                   != critical_hurwitz.FALLBACK_NONE)) * scanned_share
+        codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, critical_static()[:3], cvalues, cshape))
+        flagged = 0  # points the scan kernels (as the API runs them) hand on to the tiered search
+        for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
+            at = np.flatnonzero(codes == code)
+            if at.size:
+                flags = np.asarray(batching.evaluate(kernel, critical_static(), cvalues, cshape, at=at)[3])
+                flagged += int(np.sum(flags == critical_hurwitz.FALLBACK_REFERENCE))
+    scanned_share = float(np.mean(np.isin(codes, list(critical_hurwitz.SCAN_KERNELS))))
+    h3_share = float(np.mean(codes == critical_hurwitz.SIGN_CHANGES))
+    fallback_share = flagged / codes.size
     a, b = res.value[:n_crit_ref], ref_res.value
     both = np.isfinite(a) & np.isfinite(b)
     rel = float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both]))) if both.any() else 0.0
@@ -279,8 +284,8 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
                   "status_disagreements": int(np.sum(res.status[:n_crit_ref] != ref_res.status)),
                   "compared_points": int(n_crit_ref)},
         note="constant-sign pre-pass (Descartes on the expanded H3), then scan 128 + ITP on the shifted "
-        f"Hurwitz value on the rest, rtol 1e-12, lo=1e-2, hi=1e4 (scanned: {scanned_share:.2%} of points; "
-        f"fallback to the tiered search: {fallback_share:.2%})")
+        f"Hurwitz value on the rest, rtol 1e-12, lo=1e-2, hi=1e4 (scanned: {scanned_share:.2%} of points, "
+        f"{h3_share:.2%} on H3 alone; fallback to the tiered search: {fallback_share:.2%})")
     # the same on a smaller call: each call's later passes (the slow crossings'
     # second ITP pass, the reference search on the few flagged points) take
     # a few ms however many points it has
@@ -308,8 +313,9 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 KERNELS_ALONE = {
     "stability": "quartic.hurwitz_class (tier 1)",
     "eigenvalues": "pair_roots.eigenvalues",
-    "critical": "critical_hurwitz.constant_sign on every point + critical_point_hurwitz (Omega in 1e-2..1e4, "
-                "default search: 128 values, rtol 1e-12) on the share it leaves",
+    "critical": "critical_hurwitz.constant_sign on every point + the scan kernels (critical_point_hurwitz_h3 "
+                "on its SIGN_CHANGES points, critical_point_hurwitz on SIGN_UNKNOWN; Omega in 1e-2..1e4, "
+                "default search: 128 values, rtol 1e-12) on the shares it leaves",
 }
 
 
@@ -345,17 +351,22 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
         # same code for every point under vmap)
         values, shape = mdl.resolve({k: v for k, v in points.items() if k != "Omega"}, exclude=("Omega",))
         static = critical_static()
-        scan = _program_alone(critical_hurwitz.critical_point_hurwitz, static, False, values,
-                              batching.DEFAULT_CHUNK_SIZE, reps)
         sign = _program_alone(critical_hurwitz.constant_sign, static[:3], False, values,
                               batching.DEFAULT_CHUNK_SIZE, reps)
         with jax.enable_x64(True):
             codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, static[:3], values, shape))
-        rest = float(np.mean(codes == critical_hurwitz.SIGN_UNKNOWN))
-        per_point = 1.0 / sign["points_per_s"] + rest / scan["points_per_s"]
-        return {**scan, "first_s": scan["first_s"] + sign["first_s"], "best_s": scan["points"] * per_point,
-                "points_per_s": 1.0 / per_point, "scan_kernel_points_per_s": scan["points_per_s"],
-                "constant_sign_points_per_s": sign["points_per_s"], "scanned_share": rest}
+        per_point, first_s, out = 1.0 / sign["points_per_s"], sign["first_s"], {}
+        for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
+            share = float(np.mean(codes == code))
+            if share:  # timed on every point (the same code for every point under vmap)
+                scan = _program_alone(kernel, static, False, values, batching.DEFAULT_CHUNK_SIZE, reps)
+                per_point += share / scan["points_per_s"]
+                first_s += scan["first_s"]
+                out.update({f"{kernel.__name__}_points_per_s": scan["points_per_s"],
+                            f"{kernel.__name__}_share": share})
+        return {**scan, **out, "first_s": first_s, "best_s": scan["points"] * per_point,
+                "points_per_s": 1.0 / per_point, "constant_sign_points_per_s": sign["points_per_s"],
+                "scanned_share": float(np.mean(np.isin(codes, list(critical_hurwitz.SCAN_KERNELS))))}
     else:
         point_fn = quartic.hurwitz_class if kind == "stability" else pair_roots.eigenvalues
         static, looped = (mdl,), True

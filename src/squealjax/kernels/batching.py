@@ -224,24 +224,41 @@ class _Inputs:
     parameters, so no NaN or out-of-range value is ever traced). A buffer
     is aliased too, so it is reused only after its chunk has finished."""
 
-    def __init__(self, arrays: list[np.ndarray], size: int, width: int):
-        self.arrays, self.size, self.width, self.free = arrays, size, width, []
+    def __init__(self, arrays: list[np.ndarray], size: int, width: int, at: np.ndarray | None = None):
+        self.arrays, self.size, self.width, self.free, self.at = arrays, size, width, [], at
         # the index of each array's first point on an ALIGNMENT boundary
-        # (None: no window ever, e.g. a strided array)
+        # (None: no window ever, e.g. a strided array, or points taken at `at`)
         self.first_aligned = [
             ((-a.ctypes.data) % ALIGNMENT) // a.itemsize
-            if a.flags.c_contiguous and a.dtype == np.float64 and a.ctypes.data % a.itemsize == 0 else None
+            if at is None and a.flags.c_contiguous and a.dtype == np.float64 and a.ctypes.data % a.itemsize == 0
+            else None
             for a in arrays
         ]
 
     def fill(self, start: int):
         """``(arrays, offsets, n, buffer)``: the points ``start : start + n``
-        (``n <= size``) as :func:`compiled` takes them, and the copy buffer
-        they use (None: all windows) for :meth:`release`."""
+        (``n <= size``; of ``at``, where given) as :func:`compiled` takes
+        them, and the copy buffer they use (None: all windows) for
+        :meth:`release`. Points at ``at`` are gathered chunk by chunk into
+        the buffer (gathering all of them first, on this thread before any
+        chunk could start, took 4-24 ms for five parameters of 2^19 points,
+        and the gathered arrays, not aligned, were copied once more)."""
         parts, offsets, buf = [], np.zeros(len(self.arrays), np.int32), None
-        total = self.arrays[0].shape[0]  # every array holds all the points
+        total = self.arrays[0].shape[0] if self.at is None else self.at.size
         n = min(self.size, total - start)
+        idx = None if self.at is None else self.at[start : start + n]
         for i, (v, first) in enumerate(zip(self.arrays, self.first_aligned)):
+            if idx is not None:
+                if buf is None:
+                    buf = self.free.pop() if self.free else _aligned_empty((len(self.arrays), self.width + HEAD))
+                row = buf[i]
+                if v.dtype == row.dtype:
+                    np.take(v, idx, out=row[:n])
+                else:
+                    row[:n] = np.take(v, idx)
+                row[n:] = row[n - 1]
+                parts.append(row)
+                continue
             if first is not None:
                 offset = (start - first) % HEAD
                 begin = start - offset
@@ -306,7 +323,9 @@ class _Layout:
             with ``at``).
         names: the varying parameters, sorted (the same parameters given in
             another keyword order share the compilation).
-        varying: their flat float64 arrays, in the order of ``names``.
+        varying: their flat float64 arrays, in the order of ``names`` (all
+            the points of ``params``, also with ``at``).
+        at: the flat indices of the points evaluated, or None for all.
         fixed_names, fixed: where every scalar parameter is float64, their
             sorted names and one array of their values (one dispatch
             argument, not one each); else None and the dict of them.
@@ -316,18 +335,21 @@ class _Layout:
         total = int(np.prod(shape, dtype=np.int64))
         fixed = {k: v for k, v in params.items() if v.ndim == 0}
         varying = {k: np.broadcast_to(v, shape).reshape(-1) for k, v in params.items() if v.ndim > 0}
-        if at is not None:
-            at = np.asarray(at, dtype=np.int64).reshape(-1)
-            if at.size == 0:
-                raise ValueError("evaluate(at=...) needs at least one index")
-            total, shape = int(at.size), (int(at.size),)
-            varying = {k: v[at] for k, v in varying.items()}
         if not varying:  # every value a scalar: vmap still needs one mapped axis
             # the same one whichever keywords were given, so that scalar calls of
             # a kernel share one program (a layout costs the eigenvalue and
             # critical kernels 4-9 s to trace and compile)
             name = min(fixed)
             varying = {name: np.broadcast_to(fixed.pop(name), (total,))}
+        if at is not None:
+            # the points are taken at `at` chunk by chunk (_Inputs.fill), not here
+            at = np.asarray(at, dtype=np.int64).reshape(-1)
+            if at.size == 0:
+                raise ValueError("evaluate(at=...) needs at least one index")
+            if at.min() < -total or at.max() >= total:
+                raise IndexError(f"evaluate(at=...): an index is out of range for {total} points")
+            total, shape = int(at.size), (int(at.size),)
+        self.at = at
         self.total, self.shape = total, shape
         self.names = tuple(sorted(varying))
         self.varying = [varying[k] for k in self.names]
@@ -341,9 +363,12 @@ class _Layout:
                             looped=looped) for d in devices}
 
     def gathered(self, idx: np.ndarray, width: int) -> tuple:
-        """``(arrays, offsets)`` of the points ``idx`` as :func:`compiled` takes
-        them: copied into the rows of a fresh aligned buffer (aliased by JAX,
-        so not reused), padded by repeating the last point."""
+        """``(arrays, offsets)`` of the points ``idx`` (of :attr:`shape`) as
+        :func:`compiled` takes them: copied into the rows of a fresh aligned
+        buffer (aliased by JAX, so not reused), padded by repeating the last
+        point."""
+        if self.at is not None:
+            idx = self.at[idx]
         buf = _aligned_empty((len(self.names), width + HEAD))
         m = idx.size
         for row, v in zip(buf, self.varying):
@@ -419,7 +444,7 @@ def _start_chunks(pipeline: _Pipeline, fns: dict, layout: _Layout, size: int, do
     ``done(start, outputs)`` as each finishes (the last few may still be in
     flight on return: ``pipeline.settle()``)."""
     width = _width(size)
-    inputs = _Inputs(layout.varying, size, width)
+    inputs = _Inputs(layout.varying, size, width, layout.at)
     # The scalars go with each chunk as the numpy values they are: the pinned
     # jit's C++ dispatch places them in a few us; device_put of the dict,
     # once per device and call, cost ~65 us a scalar (is_stable on 2^20 von

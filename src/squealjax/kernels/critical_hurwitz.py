@@ -159,7 +159,9 @@ BOUND_LOOSENESS = 32.0
 __all__ = [
     "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
     "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_SLACK", "LONG_ITP_STEPS", "NOISE_LEVEL",
-    "bound_group", "critical_point_hurwitz", "critical_point_hurwitz_long",
+    "SCAN_KERNELS", "SIGN_CHANGES", "SIGN_STABLE", "SIGN_UNKNOWN", "SIGN_UNSTABLE",
+    "bound_group", "constant_sign", "critical_point_hurwitz", "critical_point_hurwitz_h3",
+    "critical_point_hurwitz_long",
 ]
 
 
@@ -318,7 +320,87 @@ def _laurent_classifier(model, over, params, scan):
     return classify
 
 
-def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None):
+def _signed(lq, shifted):
+    """``(signed, certified)``: the shifted Laurent coefficients times the sign
+    of ``c4``'s first term (``{power: (value, abs_sum)}`` each, ``c4``
+    first), and whether ``c4``, ``c3``, ``c1`` and ``c0`` provably keep that
+    sign at every ``x > 0``: each of their Laurent terms is above
+    ``BAND_FACTOR`` times its rounding bound or exactly zero (all its product
+    terms zero), and one of them is above it, so ``c_i(x) > BAND_FACTOR *
+    e_i(x)`` (the scan's own rounding bound, :meth:`LaurentQuartic.rounding`)
+    at every ``x > 0``."""
+    eps, band = quartic._EPS, quartic.BAND_FACTOR
+    rounding = lq.rounding()
+    sign = jnp.where(next(iter(shifted[0].values()))[0] < 0, -1.0, 1.0)
+    signed = tuple({k: (sign * v, b) for k, (v, b) in c.items()} for c in shifted)
+
+    def positive(c):  # every term above its band or exactly zero, one above
+        above = [v > band * rounding * eps * b for v, b in c.values()]
+        exact = [a | (b == 0) for a, (_, b) in zip(above, c.values())]
+        return jnp.all(jnp.stack(exact)) & jnp.any(jnp.stack(above))
+
+    certified = positive(signed[0]) & positive(signed[1]) & positive(signed[3]) & positive(signed[4])
+    return signed, certified
+
+
+def _hurwitz_classifier(model, over, params, scan):
+    """:func:`_laurent_classifier`'s ``classify`` for points whose ``c4, c3,
+    c1, c0`` keep their signs at every ``x > 0`` (:func:`_signed`'s
+    ``certified``; :data:`SIGN_CHANGES` of :func:`constant_sign`): there the
+    test says stable exactly where ``H3(x) > 0``, and a scan value needs
+    ``H3`` alone, from its expansion into one Laurent polynomial
+    (:class:`quartic_laurent.LaurentHurwitz`, computed once per point): a dot
+    product of its 8 coefficients with the value's powers for von Wagner's
+    ``Omega``, instead of the five coefficients, their product terms and
+    three sign conditions (~25 operations a value instead of ~65).
+
+    The values decided agree with :func:`_laurent_classifier`'s wherever
+    both decide (both tests are rigorous for the same shifted quartic); the
+    bands differ (this one's bound, ``evaluation_rounding * eps * sum_k T_k
+    |x|^k``, is the other's ``T_S`` bound expanded, with ~20% more
+    roundings), and a value in either band flags the point for the
+    reference search. At a point that is not certified every value is in the
+    band (the bound is infinite), so the kernel stays correct, if slow,
+    wherever it is called. None where :func:`_laurent_classifier` is None or
+    :func:`_certifiable` fails."""
+    shifted = _laurent_shifted(model, over, params, scan)
+    if shifted is None or not _certifiable(shifted[1], shifted[2]):
+        return None
+    lq, shifted, values = shifted
+    signed, certified = _signed(lq, shifted)
+    hl = quartic_laurent.LaurentHurwitz(signed, lq.rounding())
+    powers = quartic_laurent.powers_table(hl.powers, values)
+    abs_powers = {k: np.abs(v) for k, v in powers.items()}
+    table = {k: jnp.asarray(v) for k, v in powers.items()}
+    size = bound_group(abs_powers)
+    group_table = {k: jnp.asarray(np.array([v[g : g + size].max() for g in range(0, len(values), size)]))
+                   for k, v in abs_powers.items()}
+    limit = quartic.BAND_FACTOR * hl.evaluation_rounding * quartic._EPS
+
+    def dot(coefficients, powers):
+        terms = [coefficients[k] * powers[k] for k in hl.powers]
+        return sum(terms[1:], terms[0])
+
+    def decide(i, bound):
+        h3 = dot(hl.values, {k: v[i] for k, v in table.items()})
+        return h3 > bound, h3 < -bound
+
+    def bound_at(g):
+        return jnp.where(certified, limit * dot(hl.sums, {k: v[g] for k, v in group_table.items()}), jnp.inf)
+
+    def classify(i):
+        return decide(i, jnp.where(certified, limit * dot(hl.sums, {k: jnp.abs(v[i]) for k, v in table.items()}),
+                                   jnp.inf))
+
+    def group(g, count=size):
+        bound = bound_at(g)
+        return [decide(g * size + t, bound) for t in range(count)]
+
+    classify.group, classify.size = group, size
+    return classify
+
+
+def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None, hurwitz_scan=False):
     """Critical value of ``over`` at one point of a two-DOF model.
 
     Args:
@@ -333,6 +415,11 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         params: the point's other parameters, scalars.
         steps: ITP steps (None: :data:`ITP_STEPS`); a point not converged
             after them is flagged.
+        hurwitz_scan: scan with ``H3`` alone (:func:`_hurwitz_classifier`),
+            for points where :func:`constant_sign` gives
+            :data:`SIGN_CHANGES`; elsewhere every scan value is in its band,
+            so the point is flagged for the reference search. Ignored where
+            the model is not Laurent in ``over``.
 
     Returns:
         ``(value, status, changes, fallback)``: as
@@ -353,7 +440,9 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     # it once per carry (4x the work, measured); one carry, one evaluation.
     bits = MAX_SCAN_POINTS.bit_length()  # scan index + 1 and change count fit
 
-    classify = _laurent_classifier(model, over, params, scan_values)
+    classify = (_hurwitz_classifier if hurwitz_scan else _laurent_classifier)(model, over, params, scan_values)
+    if classify is None and hurwitz_scan:
+        classify = _laurent_classifier(model, over, params, scan_values)
     unroll = SCAN_UNROLL
     if classify is None:
         unroll = GENERAL_SCAN_UNROLL
@@ -471,9 +560,21 @@ def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
     return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS)
 
 
+def critical_point_hurwitz_h3(model, over, scan, log_spacing, rtol, params):
+    """:func:`critical_point_hurwitz` with the ``H3``-only scan
+    (``hurwitz_scan=True``), for the points :func:`constant_sign` gives
+    :data:`SIGN_CHANGES`: the same answers (bit for bit on 2^18 random von
+    Wagner points; only the bands of the two scans differ, see
+    :func:`_hurwitz_classifier`) at ~0.78 of the cost (485 against 623 ns a
+    point on one core, measured)."""
+    return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, hurwitz_scan=True)
+
+
 #: Codes of :func:`constant_sign`: the scan must decide; stable at every
-#: value ``> 0``; unstable at every value ``> 0``.
-SIGN_UNKNOWN, SIGN_STABLE, SIGN_UNSTABLE = 0, 1, 2
+#: value ``> 0``; unstable at every value ``> 0``; ``c4, c3, c1, c0`` keep
+#: their signs at every value ``> 0`` and only ``H3``'s may change, so the
+#: scan needs ``H3`` alone (:func:`critical_point_hurwitz_h3`).
+SIGN_UNKNOWN, SIGN_STABLE, SIGN_UNSTABLE, SIGN_CHANGES = 0, 1, 2, 3
 
 
 def _certifiable(shifted, values) -> bool:
@@ -509,7 +610,10 @@ def constant_sign(model, over, scan, params):
     where the Laurent scan's test (the quartic shifted by the point's one
     constant ``s``, see :func:`_laurent_classifier`) provably gives the same
     answer at every ``x > 0``, so the scan and its refinement can be skipped;
-    :data:`SIGN_UNKNOWN` elsewhere.
+    :data:`SIGN_CHANGES` where ``c4, c3, c1, c0`` provably keep their signs
+    at every ``x > 0`` but ``H3``'s coefficients do not share one (the scan
+    then needs only ``H3``: :func:`critical_point_hurwitz_h3`; every other
+    random von Wagner point); :data:`SIGN_UNKNOWN` elsewhere.
 
     Proof, where it decides. ``c4`` has one sign and ``c0, c1, c3`` (times
     it) only positive Laurent coefficients, each beyond ``BAND_FACTOR``
@@ -528,23 +632,18 @@ def constant_sign(model, over, scan, params):
     if inputs is None:
         return jnp.int8(SIGN_UNKNOWN)
     lq, shifted = inputs
-    eps, band = quartic._EPS, quartic.BAND_FACTOR
-    rounding = lq.rounding()
-    sign = jnp.where(next(iter(shifted[0].values()))[0] < 0, -1.0, 1.0)
-    signed = tuple({k: (sign * v, b) for k, (v, b) in c.items()} for c in shifted)
-
-    def positive(c):  # every term above its band or exactly zero, one above
-        above = [v > band * rounding * eps * b for v, b in c.values()]
-        exact = [a | (b == 0) for a, (_, b) in zip(above, c.values())]
-        return jnp.all(jnp.stack(exact)) & jnp.any(jnp.stack(above))
-
-    certified = positive(signed[0]) & positive(signed[1]) & positive(signed[3]) & positive(signed[4])
-    hl = quartic_laurent.LaurentHurwitz(signed, rounding)
-    limit = band * hl.coefficient_rounding * eps
+    signed, certified = _signed(lq, shifted)
+    hl = quartic_laurent.LaurentHurwitz(signed, lq.rounding())
+    limit = quartic.BAND_FACTOR * hl.coefficient_rounding * quartic._EPS
     plus = [hl.values[k] > limit * hl.sums[k] for k in hl.powers]
     minus = [hl.values[k] < -limit * hl.sums[k] for k in hl.powers]
     zero = [hl.sums[k] == 0 for k in hl.powers]
     all_plus = jnp.all(jnp.stack([p | z for p, z in zip(plus, zero)])) & jnp.any(jnp.stack(plus))
     all_minus = jnp.all(jnp.stack([m | z for m, z in zip(minus, zero)])) & jnp.any(jnp.stack(minus))
-    code = jnp.where(certified & all_plus, SIGN_STABLE, jnp.where(certified & all_minus, SIGN_UNSTABLE, SIGN_UNKNOWN))
+    code = jnp.where(certified & all_plus, SIGN_STABLE, jnp.where(certified & all_minus, SIGN_UNSTABLE,
+                                                                   jnp.where(certified, SIGN_CHANGES, SIGN_UNKNOWN)))
     return code.astype(jnp.int8)
+
+
+#: The scan kernel for each :func:`constant_sign` code that needs a scan.
+SCAN_KERNELS = {SIGN_UNKNOWN: critical_point_hurwitz, SIGN_CHANGES: critical_point_hurwitz_h3}
