@@ -69,7 +69,13 @@ coefficients and ``H3`` expanded into one Laurent polynomial (Descartes'
 rule of signs), that a point's test has one answer at every scan value:
 such points (about half of random von Wagner points over 1e-2..1e4, at
 ~1/12 of this kernel's cost) need no scan; :meth:`squealjax.Options.critical_result`
-runs it first and this kernel on the rest.
+runs it first and this kernel on the rest. Where it proves the signs of
+``c4, c3, c1, c0`` but ``H3``'s coefficients change sign
+(:data:`SIGN_CHANGES`: the other half of von Wagner's points), the scan
+needs ``H3`` alone, from that same expansion (:func:`_hurwitz_classifier`,
+:func:`critical_point_hurwitz_h3`): a dot product of 8 coefficients a value
+instead of the five coefficients and three sign conditions, the same
+answers at ~0.78 of the cost.
 
 Fallback. A point is flagged (``fallback != 0``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
