@@ -355,7 +355,7 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
                               batching.DEFAULT_CHUNK_SIZE, reps)
         with jax.enable_x64(True):
             codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, static[:3], values, shape))
-        per_point, first_s, out = 1.0 / sign["points_per_s"], sign["first_s"], {}
+        per_point, first_s, out, scan = 1.0 / sign["points_per_s"], sign["first_s"], {}, sign
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
             share = float(np.mean(codes == code))
             if share:  # timed on every point (the same code for every point under vmap)

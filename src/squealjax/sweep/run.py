@@ -96,10 +96,13 @@ MAX_KERNEL_CHUNK = 32768
 #: :data:`MAX_GROUP` chunks) a call: each call ends by waiting for its last
 #: kernel and runs its fallback passes while the devices idle, so fewer,
 #: larger calls keep them busier (10^6-point critical map, 2 cores: 1.6x
-#: the kernel's time with one 65536-point chunk a call, 1.4x with two). The
-#: chunks stay the file's units (written, marked done and resumed one by
-#: one); results do not depend on the grouping.
-GROUP_POINTS = 131072
+#: the kernel's time with one 65536-point chunk a call, 1.4x with two; with
+#: the faster critical kernel of session 17, uncompressed, 1.21-1.27x with
+#: 131072 points a call, 1.14-1.15x with 262144, 1.15x with 524288; gzip
+#: 1.50-1.57x for all three, its compression competing with the kernel for
+#: the two cores). The chunks stay the file's units (written, marked done
+#: and resumed one by one); results do not depend on the grouping.
+GROUP_POINTS = 262144
 MAX_GROUP = 4
 
 
