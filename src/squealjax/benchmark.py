@@ -285,7 +285,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
                   "compared_points": int(n_crit_ref)},
         note="constant-sign pre-pass (Descartes on the expanded H3), then scan 128 + ITP on the shifted "
         f"Hurwitz value on the rest, rtol 1e-12, lo=1e-2, hi=1e4 (scanned: {scanned_share:.2%} of points, "
-        f"{h3_share:.2%} on H3 alone; fallback to the tiered search: {fallback_share:.2%})")
+        f"{h3_share:.2%} on H3 alone; fallback to the tiered search: {fallback_share:.3%})")
     # the same on a smaller call: each call's later passes (the slow crossings'
     # second ITP pass, the reference search on the few flagged points) take
     # a few ms however many points it has
