@@ -552,6 +552,25 @@ def test_h3_scan_answers_as_the_general_scan(name, over, lo, hi):
     static = (mdl, over, scan, search.is_log(lo, hi), search.rtol)
     changes = np.flatnonzero(code == critical_hurwitz.SIGN_CHANGES)
     assert changes.size >= 10
+    # what SIGN_CHANGES claims, checked independently (numpy: the monic
+    # quartic's coefficients from the state matrix's LAPACK eigenvalues, shifted
+    # by the kernel's s = max(base(lo), base(hi)) of the references' tolerance,
+    # i.e. the elementary symmetric functions of lambda_i - s): c3, c1, c0 > 0
+    # at every scan value, so only H3 decides there
+    point = {k: np.asarray(v)[changes] if np.ndim(v) else v for k, v in p.items()}
+    defaults = {q.name: q.default for q in mdl.parameters}
+
+    def state(x):
+        return R.state_matrix(*R.matrices(name, {**point, over: np.full(changes.size, x)}, defaults))
+
+    shift = np.maximum(R.stability_tolerance(state(scan[0])), R.stability_tolerance(state(scan[-1])))
+    for x in scan:
+        mu = np.linalg.eigvals(state(x)) - shift[:, None]  # roots of the shifted quartic
+        c3 = -mu.sum(-1).real
+        c1 = -sum(mu[:, i] * mu[:, j] * mu[:, k] for i in range(4) for j in range(i + 1, 4)
+                  for k in range(j + 1, 4)).real
+        c0 = np.prod(mu, axis=-1).real
+        assert (c3 > 0).all() and (c1 > 0).all() and (c0 > 0).all(), x
     general, h3 = ([np.asarray(x) for x in batching.evaluate(fn, static, values, shape, 256, at=changes)]
                    for fn in (critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3))
     both = (general[3] == critical_hurwitz.FALLBACK_NONE) & (h3[3] == critical_hurwitz.FALLBACK_NONE)
@@ -595,7 +614,7 @@ def test_constant_sign_prepass_on_other_parameters_matches_the_lapack_search(nam
     assert critical_hurwitz.constant_sign_applies(mdl, over, scan)
     values, shape = mdl.resolve(p, exclude=(over,))
     code = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, over, scan), values, shape, 256))
-    assert (code != critical_hurwitz.SIGN_UNKNOWN).sum() >= 4
+    assert np.isin(code, (critical_hurwitz.SIGN_STABLE, critical_hurwitz.SIGN_UNSTABLE)).sum() >= 4
     fast = sj.critical_result(mdl, over, lo, hi, **p)
     ref = sj.Options(method="eigenvalues").critical_result(mdl, over, lo, hi, **p)
     np.testing.assert_array_equal(fast.status, ref.status)
