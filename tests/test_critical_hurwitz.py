@@ -167,9 +167,18 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
         two_pass = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     finally:
         batching.clear_caches()
-    # the slow points went to the long kernel, and none of them on to the reference search
+    # the slow points went to the long kernel, and on to the reference search
+    # only what it flags (none of the slow crossings: they converge there)
     assert handed["critical_point_hurwitz_long"] == slow
-    assert handed.get("_critical_point", 0) == int((fallback == critical_hurwitz.FALLBACK_REFERENCE).sum())
+    mdl = model("vonwagner")
+    values, shape = mdl.resolve(p, exclude=("Omega",))
+    search = sj.Search()
+    static = (mdl, "Omega", tuple(float(x) for x in search.scan(1e-2, 1e4)), True, search.rtol)
+    at = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
+    still = np.asarray(evaluate(critical_hurwitz.critical_point_hurwitz_long, static, values, shape, at=at)[3])
+    assert (still[crossing[at]] != critical_hurwitz.FALLBACK_STEPS).all()
+    assert handed.get("_critical_point", 0) == int((fallback == critical_hurwitz.FALLBACK_REFERENCE).sum()
+                                                   + (still != critical_hurwitz.FALLBACK_NONE).sum())
     np.testing.assert_array_equal(two_pass.status, normal.status)
     np.testing.assert_array_equal(two_pass.changes, normal.changes)
     np.testing.assert_allclose(two_pass.value, normal.value, rtol=1e-10)
@@ -177,6 +186,58 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
     ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     np.testing.assert_array_equal(two_pass.status, ref.status)
     np.testing.assert_allclose(two_pass.value, ref.value, rtol=1e-9)
+
+
+def test_a_crossing_next_to_a_scan_value_is_decided_by_the_second_pass(monkeypatch):
+    # A crossing within ~1e-6 relative of a scan value puts that value in the
+    # Laurent scan's rounding band. The first pass hands such a point to the
+    # second (critical_point_hurwitz_long: the per-value scan, with a finer
+    # bound), which decides it at 1e-6 and hands a crossing at 1e-8 on to
+    # the reference search; the API's answers equal LAPACK's search.
+    search = sj.Search()
+    scan = tuple(float(x) for x in search.scan(1e-2, 1e4))
+    x_j = scan[int(np.searchsorted(scan, 30.0))]
+    fixed = dict(mu=0.6, N0=3000.0, d=2.0)
+    ks = np.geomspace(1e6, 2e7, 512)
+    c = sj.critical("vonwagner", "Omega", 1e-2, 1e4, k=ks, **fixed)
+    finite = np.isfinite(c[:-1]) & np.isfinite(c[1:])
+    i = np.flatnonzero(finite & (np.sign(c[:-1] - x_j) != np.sign(c[1:] - x_j)))[0]
+
+    def k_for(target):  # bisection in k for Omega_crit(k) = target (construction only)
+        a, b = ks[i], ks[i + 1]
+        fa = float(sj.critical("vonwagner", "Omega", 1e-2, 1e4, k=a, **fixed)) - target
+        for _ in range(50):
+            m = np.sqrt(a * b)
+            fm = float(sj.critical("vonwagner", "Omega", 1e-2, 1e4, k=m, **fixed)) - target
+            a, fa, b = (m, fm, b) if np.sign(fm) == np.sign(fa) else (a, fa, m)
+        return np.sqrt(a * b)
+
+    deltas = np.array([1e-6, 2e-6, -1e-6, 1e-8])  # crossing at x_j (1 - delta)
+    p = dict(k=np.array([k_for(x_j * (1 - d)) for d in deltas]), **fixed)
+    mdl = model("vonwagner")
+    values, shape = mdl.resolve(p, exclude=("Omega",))
+    static = (mdl, "Omega", scan, search.is_log(1e-2, 1e4), search.rtol)
+    for first in (critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3):
+        assert (np.asarray(batching.evaluate(first, static, values, shape, 8)[3])
+                == critical_hurwitz.FALLBACK_STEPS).all()
+    second = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, static, values, shape, 8)[3])
+    np.testing.assert_array_equal(second, [critical_hurwitz.FALLBACK_NONE] * 3 + [critical_hurwitz.FALLBACK_REFERENCE])
+    handed = {}
+    evaluate = batching.evaluate
+
+    def counting(point_fn, static, values, shape, chunk_size=batching.DEFAULT_CHUNK_SIZE, at=None, **kw):
+        handed[point_fn.__name__] = handed.get(point_fn.__name__, 0) + (len(at) if at is not None else -1)
+        return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
+
+    monkeypatch.setattr(batching, "evaluate", counting)
+    fast = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    monkeypatch.undo()
+    assert handed["critical_point_hurwitz_long"] == 4 and handed["_critical_point"] == 1
+    ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
+    np.testing.assert_array_equal(fast.status, ref.status)
+    np.testing.assert_array_equal(fast.changes, ref.changes)
+    np.testing.assert_allclose(fast.value, ref.value, rtol=1e-9)
+    np.testing.assert_allclose(fast.value, x_j * (1 - deltas), rtol=1e-9)
 
 
 def test_undamped_coalescence_goes_to_the_reference_search():

@@ -81,11 +81,17 @@ Fallback. A point is flagged (``fallback != 0``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
 a crossing with ``kappa_hat > 1 + KAPPA_SLACK`` (e.g. every undamped
 coalescence, where kappa is unbounded), a bracket whose ends do not have
-opposite signs, or ITP not converging in :data:`ITP_STEPS` steps (these
-are first rerun by :func:`critical_point_hurwitz_long`, the same kernel with
-:data:`LONG_ITP_STEPS` steps).
-:meth:`squealjax.Options.critical_result` reruns flagged points with the
-reference search on the tiered indicator. The kernel itself never raises.
+opposite signs, or ITP not converging in :data:`ITP_STEPS` steps. Slow
+crossings and, after a Laurent scan, crossings next to a scan value (the
+value in the band, or a bracket end on which the one shift and the
+refinement's per-value base disagree) are first rerun by
+:func:`critical_point_hurwitz_long`: :data:`LONG_ITP_STEPS` steps and the
+per-value scan, whose band is narrower (measured: it decides crossings
+within 1e-6 relative of a scan value, not within 1e-7; 8 of the 10 that 2^20
+random von Wagner points flag, in two samples).
+:meth:`squealjax.Options.critical_result` reruns what is still flagged with
+the reference search on the tiered indicator (~5 ms for a few points, a
+step costing ~30 us however few). The kernel itself never raises.
 """
 
 from __future__ import annotations
@@ -406,7 +412,8 @@ def _hurwitz_classifier(model, over, params, scan):
     return classify
 
 
-def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None, hurwitz_scan=False):
+def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None, hurwitz_scan=False,
+                           general_scan=False):
     """Critical value of ``over`` at one point of a two-DOF model.
 
     Args:
@@ -426,14 +433,21 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
             :data:`SIGN_CHANGES`; elsewhere every scan value is in its band,
             so the point is flagged for the reference search. Ignored where
             the model is not Laurent in ``over``.
+        general_scan: classify each scan value from the model itself at its
+            own base tolerance, with the test's first-order rounding bound
+            (as the refinement evaluates it), not from the Laurent
+            coefficients with one shift a point (~3x the scan's cost): the
+            second pass's scan (:func:`critical_point_hurwitz_long`).
 
     Returns:
         ``(value, status, changes, fallback)``: as
         :func:`squealjax.kernels.critical.critical_point` (float64, int8,
         int32), plus int8 ``fallback``: :data:`FALLBACK_NONE` (trusted),
         :data:`FALLBACK_REFERENCE` (rerun with the reference search, see the
-        module docstring) or :data:`FALLBACK_STEPS` (ITP did not converge in
-        ``steps``: rerun with more).
+        module docstring) or :data:`FALLBACK_STEPS` (rerun with
+        :func:`critical_point_hurwitz_long`: ITP did not converge in
+        ``steps``, or, after a Laurent scan, a crossing next to a scan value,
+        see the code).
     """
     scan_values = scan
     scan = jnp.asarray(scan, dtype=jnp.float64)
@@ -446,9 +460,12 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     # it once per carry (4x the work, measured); one carry, one evaluation.
     bits = MAX_SCAN_POINTS.bit_length()  # scan index + 1 and change count fit
 
-    classify = (_hurwitz_classifier if hurwitz_scan else _laurent_classifier)(model, over, params, scan_values)
-    if classify is None and hurwitz_scan:
-        classify = _laurent_classifier(model, over, params, scan_values)
+    classify = None
+    if not general_scan:
+        classify = (_hurwitz_classifier if hurwitz_scan else _laurent_classifier)(model, over, params, scan_values)
+        if classify is None and hurwitz_scan:
+            classify = _laurent_classifier(model, over, params, scan_values)
+    one_shift = classify is not None  # a Laurent scan: one shift a point (see _laurent_classifier)
     unroll = SCAN_UNROLL
     if classify is None:
         unroll = GENERAL_SCAN_UNROLL
@@ -554,16 +571,29 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     kappa = _kappa_hat(model, over, params, b)
     value = jnp.where(crossing, b, jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
     vouched = ~band & (~crossing | (ordered & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
-    fallback = jnp.where(~vouched, FALLBACK_REFERENCE,
-                         jnp.where(crossing & ~converged, FALLBACK_STEPS, FALLBACK_NONE))
+    # A crossing next to a scan value: the value in the scan's rounding band
+    # (the Laurent scans' bound is up to BAND_FACTOR * 32 times the rounding,
+    # ~1e-11 to 1e-9 of H3's terms, so a crossing within ~1e-6 relative of a
+    # scan value: ~1e-5 of random von Wagner points), or a bracket end where
+    # the one shift a point and the refinement's per-value base disagree. The
+    # second pass's per-value scan, with the finer first-order bound, decides
+    # most of them (8 of 10 in 2^20 random points, twice) for a fraction of
+    # the reference search's cost; it hands on the rest.
+    retry = one_shift & crossing & (band | ~ordered)
+    fallback = jnp.where(retry | (vouched & crossing & ~converged), FALLBACK_STEPS,
+                         jnp.where(vouched, FALLBACK_NONE, FALLBACK_REFERENCE))
     return value, status, changes, fallback.astype(jnp.int8)
 
 
 def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
-    """:func:`critical_point_hurwitz` with :data:`LONG_ITP_STEPS` steps: the
-    second pass on the points the first one flags (slow crossings converge
-    here; the other reasons to flag stay flagged)."""
-    return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS)
+    """:func:`critical_point_hurwitz` with :data:`LONG_ITP_STEPS` steps and
+    the per-value scan (``general_scan=True``): the second pass on the points
+    the first one flags :data:`FALLBACK_STEPS`. Slow crossings converge here,
+    and crossings next to a scan value are decided by the per-value test,
+    whose band is narrower; what it cannot vouch for is flagged
+    :data:`FALLBACK_REFERENCE`."""
+    return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS,
+                                  general_scan=True)
 
 
 def critical_point_hurwitz_h3(model, over, scan, log_spacing, rtol, params):
