@@ -267,15 +267,19 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     cvalues, cshape = sj.model("vonwagner").resolve(cpoints, exclude=("Omega",))
     with jax.enable_x64(True):
         codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, critical_static()[:3], cvalues, cshape))
-        flagged = 0  # points the scan kernels (as the API runs them) hand on to the tiered search
+        flagged = 0  # points the scan kernels and the second pass (as the API runs them) hand on to the tiered search
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
             at = np.flatnonzero(codes == code)
             if at.size:
                 flags = np.asarray(batching.evaluate(kernel, critical_static(), cvalues, cshape, at=at)[3])
                 flagged += int(np.sum(flags == critical_hurwitz.FALLBACK_REFERENCE))
+                again = at[flags == critical_hurwitz.FALLBACK_STEPS]
+                if again.size:
+                    flags = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, critical_static(),
+                                                         cvalues, cshape, at=again)[3])
+                    flagged += int(np.sum(flags != critical_hurwitz.FALLBACK_NONE))
     scanned_share = float(np.mean(np.isin(codes, list(critical_hurwitz.SCAN_KERNELS))))
     h3_share = float(np.mean(codes == critical_hurwitz.SIGN_CHANGES))
-    fallback_share = flagged / codes.size
     a, b = res.value[:n_crit_ref], ref_res.value
     both = np.isfinite(a) & np.isfinite(b)
     rel = float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both]))) if both.any() else 0.0
@@ -285,7 +289,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
                   "compared_points": int(n_crit_ref)},
         note="constant-sign pre-pass (Descartes on the expanded H3), then scan 128 + ITP on the shifted "
         f"Hurwitz value on the rest, rtol 1e-12, lo=1e-2, hi=1e4 (scanned: {scanned_share:.2%} of points, "
-        f"{h3_share:.2%} on H3 alone; fallback to the tiered search: {fallback_share:.3%})")
+        f"{h3_share:.2%} on H3 alone; fallback to the tiered search: {flagged} points)")
     # the same on a smaller call: each call's later passes (the slow crossings'
     # second ITP pass, the reference search on the few flagged points) take
     # a few ms however many points it has
