@@ -209,6 +209,19 @@ def _aligned_empty(shape: tuple[int, ...], dtype=np.float64) -> np.ndarray:
     return raw[offset : offset + nbytes].view(dtype).reshape(shape)
 
 
+def _take_padded(row: np.ndarray, v: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``row`` holding ``v[idx]`` first and the last of them repeated after
+    (valid parameters in the padding, so no NaN or out-of-range value is
+    traced); ``idx`` non-empty."""
+    n = idx.size
+    if v.dtype == row.dtype:
+        np.take(v, idx, out=row[:n])
+    else:
+        row[:n] = np.take(v, idx)
+    row[n:] = row[n - 1]
+    return row
+
+
 class _Inputs:
     """The chunks' varying parameters, as JAX takes them fastest.
 
@@ -251,13 +264,7 @@ class _Inputs:
             if idx is not None:
                 if buf is None:
                     buf = self.free.pop() if self.free else _aligned_empty((len(self.arrays), self.width + HEAD))
-                row = buf[i]
-                if v.dtype == row.dtype:
-                    np.take(v, idx, out=row[:n])
-                else:
-                    row[:n] = np.take(v, idx)
-                row[n:] = row[n - 1]
-                parts.append(row)
+                parts.append(_take_padded(buf[i], v, idx))
                 continue
             if first is not None:
                 offset = (start - first) % HEAD
@@ -370,10 +377,8 @@ class _Layout:
         if self.at is not None:
             idx = self.at[idx]
         buf = _aligned_empty((len(self.names), width + HEAD))
-        m = idx.size
         for row, v in zip(buf, self.varying):
-            row[:m] = np.take(v, idx)
-            row[m:] = row[m - 1]
+            _take_padded(row, v, idx)
         return tuple(buf), np.zeros(len(self.names), np.int32)
 
 

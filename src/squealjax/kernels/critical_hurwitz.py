@@ -245,6 +245,22 @@ def bound_group(abs_powers: dict[int, np.ndarray]) -> int:
     return group
 
 
+def _scan_tables(powers, values):
+    """``(table, abs_table, size, group_table)`` of a Laurent scan over the
+    scan ``values`` (numpy float64) for the integer ``powers``: ``{k: x^k}``
+    and ``{k: |x|^k}`` over the values (as :func:`quartic_laurent.power_values`
+    rounds them), the values a rounding bound is shared by
+    (:func:`bound_group`), and each power's largest ``|x|^k`` over each group
+    of ``size`` values (the last group may be shorter); JAX arrays."""
+    table = quartic_laurent.powers_table(powers, values)
+    abs_powers = {k: np.abs(v) for k, v in table.items()}
+    size = bound_group(abs_powers)
+    group_table = {k: jnp.asarray(np.array([v[g : g + size].max() for g in range(0, len(values), size)]))
+                   for k, v in abs_powers.items()}
+    return ({k: jnp.asarray(v) for k, v in table.items()}, {k: jnp.asarray(v) for k, v in abs_powers.items()},
+            size, group_table)
+
+
 def _laurent_shifted(model, over, params, scan):
     """``(lq, shifted, values)``: the model's quartic in ``over`` as Laurent
     polynomials, its coefficients shifted by the point's one constant ``s =
@@ -303,15 +319,7 @@ def _laurent_classifier(model, over, params, scan):
         return None
     lq, shifted, values = shifted
     rounding = lq.rounding()
-    powers = quartic_laurent.powers_table(lq.powers, values)
-    abs_powers = {k: np.abs(v) for k, v in powers.items()}
-    table = {k: jnp.asarray(v) for k, v in powers.items()}
-    abs_table = {k: jnp.asarray(v) for k, v in abs_powers.items()}
-    size = bound_group(abs_powers)
-    # each power's largest |x|^k over each group of `size` values (the last
-    # group may be shorter)
-    group_table = {k: jnp.asarray(np.array([v[g : g + size].max() for g in range(0, len(values), size)]))
-                   for k, v in abs_powers.items()}
+    table, abs_table, size, group_table = _scan_tables(lq.powers, values)
 
     def at(c, which, powers):
         terms = [t[which] * powers[k] for k, t in c.items()]
@@ -381,12 +389,7 @@ def _hurwitz_classifier(model, over, params, scan):
     lq, shifted, values = shifted
     signed, certified = _signed(lq, shifted)
     hl = quartic_laurent.LaurentHurwitz(signed, lq.rounding())
-    powers = quartic_laurent.powers_table(hl.powers, values)
-    abs_powers = {k: np.abs(v) for k, v in powers.items()}
-    table = {k: jnp.asarray(v) for k, v in powers.items()}
-    size = bound_group(abs_powers)
-    group_table = {k: jnp.asarray(np.array([v[g : g + size].max() for g in range(0, len(values), size)]))
-                   for k, v in abs_powers.items()}
+    table, abs_table, size, group_table = _scan_tables(hl.powers, values)
     limit = quartic.BAND_FACTOR * hl.evaluation_rounding * quartic._EPS
 
     def dot(coefficients, powers):
@@ -401,7 +404,7 @@ def _hurwitz_classifier(model, over, params, scan):
         return jnp.where(certified, limit * dot(hl.sums, {k: v[g] for k, v in group_table.items()}), jnp.inf)
 
     def classify(i):
-        return decide(i, jnp.where(certified, limit * dot(hl.sums, {k: jnp.abs(v[i]) for k, v in table.items()}),
+        return decide(i, jnp.where(certified, limit * dot(hl.sums, {k: v[i] for k, v in abs_table.items()}),
                                    jnp.inf))
 
     def group(g, count=size):
