@@ -39,6 +39,7 @@ import h5py
 import numpy as np
 
 from squealjax.errors import ResultFileError
+from squealjax.io import deflate
 
 FORMAT_NAME = "squealjax-map"
 FORMAT_VERSION = 1
@@ -59,14 +60,16 @@ class Dataset:
 
 
 #: The storage filters a result file may use (``compression`` in a sweep
-#: file), as h5py's ``create_dataset`` arguments. gzip (level 1, after the
+#: file), as h5py's ``create_dataset`` arguments. gzip (deflate after the
 #: byte shuffle) is read by every HDF5 tool (MATLAB, h5dump, netCDF-C);
 #: h5py's own lzf by h5py and what builds on it (xarray's h5netcdf engine,
-#: pandas) only. Measured on a 10^6-point critical map (2 cores, float64
-#: ``critical``: 8 MB raw): gzip 4.2 MB, ~96 ms of the writer thread's CPU;
-#: lzf 4.45 MB, ~46 ms; none 8 MB, ~8 ms. On a machine whose cores all
-#: compute, that time comes out of the kernels (the sweep took 1.65x, 1.5x
-#: and 1.37x the kernel alone).
+#: pandas) only. The writer deflates gzip datasets' chunks itself, with zlib's
+#: run-length strategy (:mod:`squealjax.io.deflate`): on a 10^6-point critical
+#: map (float64 ``critical``: 8 MB raw) ~49 ms of CPU for 5.0 MB, against ~100
+#: ms for 4.4 MB by HDF5's filter at level 1 (lzf: 4.45 MB, ~46 ms; none: 8
+#: MB). On a machine whose cores all compute, that time comes out of the
+#: kernels (the sweep took 1.50-1.78x the kernel alone with HDF5's gzip,
+#: 1.30-1.31x with the writer's, 1.12-1.22x uncompressed).
 COMPRESSION = {
     "gzip": {"compression": "gzip", "compression_opts": 1, "shuffle": True},
     "lzf": {"compression": "lzf", "shuffle": True},
@@ -161,6 +164,7 @@ class ResultWriter:
         start = file["_progress/chunk_start"][...]
         stop = file["_progress/chunk_stop"][...]
         self._slices = [tuple(slice(int(a), int(b)) for a, b in zip(s, e)) for s, e in zip(start, stop)]
+        self._direct: dict[str, bool] = {}  # dataset -> its chunks are deflated here (see io.deflate)
 
     # -- opening ----------------------------------------------------------
     @classmethod
@@ -226,9 +230,9 @@ class ResultWriter:
                 dtype=dtype,
                 fillvalue=spec.fill,
                 chunks=_storage_chunks(shape, spec.trailing, dtype.itemsize, unit),
-                # the sweep file's choice (see COMPRESSION; gzip at level 1:
-                # 2% larger files than level 4 for a critical map, and the
-                # writer thread takes less of the cores the kernels share)
+                # the sweep file's choice (see COMPRESSION: gzip's chunks are
+                # deflated by the writer, level 1 is what other writers of
+                # the file would use)
                 **COMPRESSION[layout.compression],
             )
             ds.attrs["units"] = spec.units
@@ -277,13 +281,31 @@ class ResultWriter:
         sl = self._slices[index]
         try:
             for name, values in arrays.items():
-                self._file[name][sl] = values
+                self._write_region(name, sl, values)
             self._file.flush()
             self._file["_progress/chunk_done"][index] = 1
             self._file.flush()
         except OSError as exc:
             raise ResultFileError(f"cannot write chunk {index} to {self.path}: {exc} (disk full?)") from exc
         self.chunk_done[index] = True
+
+    def _write_region(self, name: str, sl: tuple[slice, ...], values: np.ndarray) -> None:
+        # gzip datasets: whole storage chunks deflated by io.deflate (half the
+        # CPU of HDF5's filter, and the GIL released meanwhile); anything else,
+        # or a region of partial chunks, through h5py
+        ds = self._file[name]
+        direct = self._direct.get(name)
+        if direct is None:
+            direct = self._direct[name] = deflate.direct_deflate(ds)
+        if direct:
+            values = np.asarray(values)
+            start = tuple(s.start for s in sl) + (0,) * (values.ndim - len(sl))
+            encoded = deflate.encoded_chunks(ds, start, values)
+            if encoded is not None:
+                for offset, data in encoded:
+                    ds.id.write_direct_chunk(offset, data)
+                return
+        ds[sl] = values
 
     def read(self, name: str) -> np.ndarray:
         """The whole dataset ``name`` as written so far."""

@@ -1,0 +1,84 @@
+"""Whole storage chunks of a shuffle + deflate dataset, encoded here instead of by HDF5.
+
+HDF5's deflate filter calls zlib's ``compress2`` at the dataset's level, whose
+default strategy searches hash chains for repeated strings. A stability map's
+float64 values, byte-shuffled, are two or three planes of exponent and leading
+mantissa bytes (long runs) and five or six nearly random planes, where that
+search finds almost nothing: measured on the benchmark's 10^6-point critical
+map (8 MB), level 1 takes ~100 ms of CPU for 4.43 MB, while zlib's
+run-length strategy (``Z_RLE``: matches at distance 1 only, no search) takes
+~49 ms for 5.01 MB. In a sweep that time comes out of the kernels, which keep
+both cores busy.
+
+Any deflate stream inflates the same way, whatever strategy made it, so a chunk
+encoded here (shuffle, then ``Z_RLE`` deflate in the zlib format that HDF5's
+filter writes) and stored with ``write_direct_chunk`` reads back through
+HDF5's own filter pipeline in every tool (h5py, h5dump, netCDF-C, MATLAB):
+the file format does not change. zlib also releases the GIL while it deflates,
+which HDF5's filter, under h5py's global lock, does not allow others to use.
+
+Only whole storage chunks are written this way (a hyperslab that starts on a
+chunk boundary on every axis and ends on one or at the dataset's edge); a
+chunk that extends past the edge is padded with the fill value, as HDF5 itself
+stores edge chunks. :func:`encoded_chunks` returns ``None`` for any other
+region or pipeline, and the caller then writes through h5py.
+"""
+
+from __future__ import annotations
+
+import itertools
+import zlib
+
+import h5py
+import numpy as np
+
+__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "direct_deflate", "encoded_chunks", "shuffled"]
+
+#: zlib's level and strategy for the chunks encoded here (the level hardly
+#: matters with ``Z_RLE``; 1 as the sweep file's ``gzip`` filter is declared).
+ZLIB_LEVEL = 1
+ZLIB_STRATEGY = zlib.Z_RLE
+
+
+def direct_deflate(ds: h5py.Dataset) -> bool:
+    """Whether ``ds``'s filter pipeline is exactly shuffle then deflate (the
+    sweep file's ``gzip``), so that :func:`encoded_chunks` encodes its chunks."""
+    if ds.chunks is None or ds.dtype.hasobject:
+        return False
+    plist = ds.id.get_create_plist()
+    filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+    return filters == [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE]
+
+
+def shuffled(block: np.ndarray) -> bytes:
+    """HDF5's shuffle filter: byte ``j`` of every element, for ``j`` in order
+    (a no-op for one-byte elements)."""
+    flat = np.ascontiguousarray(block)
+    return flat.view(np.uint8).reshape(-1, flat.dtype.itemsize).T.tobytes()
+
+
+def encoded_chunks(ds: h5py.Dataset, start: tuple[int, ...], values: np.ndarray):
+    """The storage chunks of ``ds`` that the hyperslab at ``start`` of
+    ``values``' shape covers, encoded: ``[(chunk offset, bytes)]``, or ``None``
+    where the hyperslab does not cover whole chunks (then write it through
+    h5py). ``values`` is cast to the dataset's dtype; ``ds`` must satisfy
+    :func:`direct_deflate`."""
+    shape, chunks = ds.shape, ds.chunks
+    values = np.asarray(values, dtype=ds.dtype)
+    if values.ndim != len(shape):
+        return None
+    stop = tuple(a + n for a, n in zip(start, values.shape))
+    for a, b, n, c in zip(start, stop, shape, chunks):
+        if not (0 <= a < b <= n) or a % c or (b % c and b != n):
+            return None
+    fill = ds.fillvalue
+    out = []
+    for offset in itertools.product(*(range(a, b, c) for a, b, c in zip(start, stop, chunks))):
+        block = values[tuple(slice(o - a, min(o + c, b) - a) for o, a, b, c in zip(offset, start, stop, chunks))]
+        if block.shape != chunks:  # past the dataset's edge: pad as HDF5 does
+            padded = np.full(chunks, fill, dtype=ds.dtype)
+            padded[tuple(slice(0, n) for n in block.shape)] = block
+            block = padded
+        deflate = zlib.compressobj(ZLIB_LEVEL, zlib.DEFLATED, zlib.MAX_WBITS, 8, ZLIB_STRATEGY)
+        out.append((offset, deflate.compress(shuffled(block)) + deflate.flush()))
+    return out

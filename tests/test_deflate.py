@@ -1,0 +1,132 @@
+"""Storage chunks deflated by squealjax.io.deflate read back through HDF5's own
+filter pipeline (the independent reference: h5py decodes them with HDF5's
+shuffle and deflate filters), and match what HDF5 itself stores."""
+
+from __future__ import annotations
+
+import zlib
+
+import h5py
+import numpy as np
+import pytest
+
+from squealjax.io import deflate
+from squealjax.sweep.run import run_sweep
+from squealjax.sweep.spec import parse_spec
+
+DTYPES = ["f8", "i1", "i4", "c16"]
+
+
+def _values(dtype, shape, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=shape) * 1e3
+    x.flat[::7] = np.nan if np.dtype(dtype).kind in "fc" else 0  # runs and specials, as in a map
+    if np.dtype(dtype).kind == "c":
+        return (x + 1j * rng.normal(size=shape)).astype(dtype)
+    return np.nan_to_num(x).astype(dtype) if np.dtype(dtype).kind in "iu" else x.astype(dtype)
+
+
+def _dataset(f, name, dtype, shape, chunks, **filters):
+    fill = np.array(np.nan if np.dtype(dtype).kind in "fc" else -1).astype(dtype)
+    kw = {"compression": "gzip", "compression_opts": 1, "shuffle": True} if not filters else filters
+    return f.create_dataset(name, shape=shape, dtype=dtype, chunks=chunks, fillvalue=fill, **kw)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_direct_chunks_read_back_through_hdf5(tmp_path, dtype):
+    # 37 x 23 (x 3 trailing) in 8 x 5 (x 3) chunks: edge chunks on both axes
+    shape, chunks = (37, 23, 3), (8, 5, 3)
+    with h5py.File(tmp_path / "a.h5", "w") as f:
+        ds = _dataset(f, "x", dtype, shape, chunks)
+        assert deflate.direct_deflate(ds)
+        values = _values(dtype, (29, 23, 3))  # rows 8..36: to the edge; columns: all
+        encoded = deflate.encoded_chunks(ds, (8, 0, 0), values)
+        assert encoded is not None and len(encoded) == 4 * 5
+        for offset, data in encoded:
+            ds.id.write_direct_chunk(offset, data)
+    with h5py.File(tmp_path / "a.h5", "r") as f:
+        back = f["x"][...]
+    np.testing.assert_array_equal(back[8:], values)  # NaN == NaN here
+    fill = np.array(np.nan if np.dtype(dtype).kind in "fc" else -1).astype(dtype)
+    np.testing.assert_array_equal(back[:8], np.full((8, 23, 3), fill, dtype=dtype))  # never written: the fill value
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_the_shuffled_bytes_are_the_ones_hdf5_stores(tmp_path, dtype):
+    # HDF5 writes an interior and an edge chunk itself; inflating its stored
+    # bytes gives exactly this module's shuffle of the same (padded) block
+    shape, chunks = (20, 13), (8, 5)
+    values = _values(dtype, shape, seed=1)
+    with h5py.File(tmp_path / "b.h5", "w") as f:
+        ds = _dataset(f, "x", dtype, shape, chunks)
+        ds[...] = values
+        ours = dict(deflate.encoded_chunks(ds, (0, 0), values))
+        for offset in [(0, 0), (16, 10)]:
+            mask, stored = ds.id.read_direct_chunk(offset)
+            assert mask == 0
+            assert zlib.decompress(stored) == zlib.decompress(ours[offset])
+        block = values[0:8, 0:5]
+        assert zlib.decompress(ds.id.read_direct_chunk((0, 0))[1]) == deflate.shuffled(block)
+
+
+def test_regions_of_partial_chunks_are_left_to_hdf5(tmp_path):
+    with h5py.File(tmp_path / "c.h5", "w") as f:
+        ds = _dataset(f, "x", "f8", (20, 13), (8, 5))
+        assert deflate.encoded_chunks(ds, (4, 0), np.zeros((8, 13))) is None  # starts inside a chunk
+        assert deflate.encoded_chunks(ds, (0, 0), np.zeros((8, 7))) is None  # ends inside one, not at the edge
+        assert deflate.encoded_chunks(ds, (0, 0), np.zeros((8,))) is None  # wrong rank
+        assert deflate.encoded_chunks(ds, (16, 10), np.zeros((4, 3))) is not None  # the edge chunk, whole
+
+
+@pytest.mark.parametrize("filters", [
+    {"compression": "lzf", "shuffle": True},
+    {"compression": "gzip"},  # no shuffle
+    {"compression": "gzip", "shuffle": True, "fletcher32": True},
+    {"chunks": True},  # chunked, no filter
+])
+def test_other_pipelines_are_left_to_hdf5(tmp_path, filters):
+    with h5py.File(tmp_path / "d.h5", "w") as f:
+        kw = dict(filters)
+        chunks = kw.pop("chunks", (8, 5))
+        ds = f.create_dataset("x", shape=(20, 13), dtype="f8", chunks=chunks, **kw)
+        assert not deflate.direct_deflate(ds)
+        assert not deflate.direct_deflate(f.create_dataset("y", shape=(4,), dtype="f8"))  # contiguous
+
+
+SPEC = """
+title = "deflate"
+model = "vonwagner"
+outputs = ["critical", "eigenvalues"]
+chunk_size = 60
+
+[axes]
+mu = { start = 0.2, stop = 0.8, num = 11 }
+N0 = { start = 1000.0, stop = 4000.0, num = 13 }
+
+[critical]
+over = "Omega"
+lo = 1e-2
+hi = 1e4
+"""
+
+
+def test_a_gzip_sweep_deflates_every_chunk_itself_and_stores_what_none_stores(tmp_path, monkeypatch):
+    calls = []
+    encode = deflate.encoded_chunks
+
+    def counted(ds, start, values):
+        out = encode(ds, start, values)
+        calls.append(out is not None)
+        return out
+
+    monkeypatch.setattr(deflate, "encoded_chunks", counted)
+    run_sweep(parse_spec(SPEC), tmp_path / "gzip.h5")
+    monkeypatch.setattr(deflate, "encoded_chunks", encode)
+    run_sweep(parse_spec('compression = "none"\n' + SPEC), tmp_path / "none.h5")
+    assert calls and all(calls)  # every dataset of every chunk (the chunks are aligned)
+    with h5py.File(tmp_path / "gzip.h5", "r") as g, h5py.File(tmp_path / "none.h5", "r") as n:
+        names = [k for k in n if isinstance(n[k], h5py.Dataset) and n[k].ndim >= 2]
+        assert {"critical", "status", "eigenvalues_re"} <= set(names)
+        for name in names:
+            assert g[name].compression == "gzip" and g[name].shuffle
+            np.testing.assert_array_equal(g[name][...], n[name][...])
