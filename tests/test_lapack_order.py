@@ -145,3 +145,34 @@ def test_no_program_of_the_api_has_two_lapack_calls_that_may_run_at_once(tmp_pat
     bad = {f"program {i} ({lapack_call_count(m)} LAPACK calls)": unordered_lapack_calls(m)[:3]
            for i, m in enumerate(with_lapack) if unordered_lapack_calls(m)}
     assert not bad, f"programs with LAPACK calls that may run at once: {bad}"
+
+
+def test_two_threads_running_lapack_searches_at_once_both_finish():
+    # Two programs that call LAPACK, started by two threads of the caller,
+    # deadlocked the intra-op pool (without LAPACK_LOCK: 5 of 5 runs hung in
+    # their first calls on 2 cores). The threads are daemons, joined with a
+    # deadline, so a regression fails here instead of hanging the run.
+    import threading
+
+    import squealjax as sj
+
+    rng = np.random.default_rng(3)
+    points = {"mu": rng.uniform(0.2, 0.8, 64), "N0": rng.uniform(1000.0, 5000.0, 64)}
+    opts = sj.Options(method="eigenvalues")
+    expected = opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, **points)
+    done, results = [0, 0], [None, None]
+
+    def work(i):
+        for _ in range(6):
+            results[i] = opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, **points)
+            done[i] += 1
+
+    threads = [threading.Thread(target=work, args=(i,), daemon=True) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert done == [6, 6], f"LAPACK searches in two threads hung: {done} of 6 calls done in each"
+    for r in results:
+        np.testing.assert_array_equal(r.value, expected.value)
+        np.testing.assert_array_equal(r.status, expected.status)

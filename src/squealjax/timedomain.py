@@ -75,6 +75,7 @@ import numpy as np
 
 from squealjax._precision import float64
 from squealjax.errors import ParameterError
+from squealjax.kernels.lapack_order import LAPACK_LOCK
 from squealjax.models import Model
 from squealjax.models import model as lookup_model
 
@@ -272,7 +273,9 @@ def _stage_operator(A: np.ndarray, h: float, method: str):
     A = jnp.asarray(A)
     G = jnp.eye(s * m) - h * jnp.kron(jnp.asarray(a), A)
     rhs = jnp.kron(jnp.ones((s, 1)), A)
-    return jnp.linalg.solve(G, rhs), jnp.asarray(h * b)
+    with LAPACK_LOCK:  # no other LAPACK program meanwhile (squealjax.kernels.lapack_order)
+        S = jnp.linalg.solve(G, rhs).block_until_ready()
+    return S, jnp.asarray(h * b)
 
 
 @functools.lru_cache(maxsize=1)

@@ -13,6 +13,7 @@ Chunks of LAPACK-free kernels are dealt out to the CPU devices in turn
 from __future__ import annotations
 
 import collections
+import contextlib
 import functools
 from collections.abc import Callable, Mapping
 
@@ -24,6 +25,7 @@ import numpy as np
 from squealjax import memory_maps
 from squealjax._precision import float64
 from squealjax.devices import IN_FLIGHT_PER_DEVICE, compiler_options, compute_devices
+from squealjax.kernels.lapack_order import LAPACK_LOCK
 
 #: Default number of points per compiled chunk: large enough to amortise the
 #: dispatch overhead, small enough that a chunk's intermediates stay in cache
@@ -505,6 +507,9 @@ def evaluate(
             holds for two LAPACK calls of one program, which
             :mod:`squealjax.kernels.lapack_order` keeps in a chain).
             ``tests/test_devices.py`` checks the spread kernels' jaxprs.
+            A kernel that is not spread runs one chunk at a time, holding
+            :data:`squealjax.kernels.lapack_order.LAPACK_LOCK`: two threads
+            of the caller never run two such programs at once either.
         min_chunk: pad a call of fewer points to this many (at most
             ``chunk_size``): a cheap kernel's fallback passes on a few
             points then share one compiled shape instead of compiling once
@@ -537,8 +542,9 @@ def evaluate(
     size = _chunk_length(layout.total, chunk_size, min_chunk, size_growth, spread)
     pipeline = _Pipeline(-(-layout.total // size), spread)
     results = _Results(layout.total)
-    _start_chunks(pipeline, layout.kernels(point_fn, static, pipeline.devices, looped), layout, size, results.put)
-    pipeline.settle()
+    with contextlib.nullcontext() if spread else LAPACK_LOCK:
+        _start_chunks(pipeline, layout.kernels(point_fn, static, pipeline.devices, looped), layout, size, results.put)
+        pipeline.settle()
     return jax.tree_util.tree_map(lambda a: a.reshape(layout.shape + a.shape[1:]), results.arrays)
 
 

@@ -17,15 +17,29 @@ So every kernel that calls LAPACK keeps its calls in a chain: each depends
 on the one before. Where the data do not already order them, :func:`after`
 adds the dependency. ``tests/test_lapack_order.py`` reads the optimised HLO
 of every program the public API compiles and checks that no two LAPACK
-calls in it are unordered. (This does not cover two programs running at
-once, e.g. on two CPU devices: :func:`squealjax.kernels.batching.evaluate`
-runs LAPACK kernels one chunk at a time for that reason.)
+calls in it are unordered.
+
+Two programs that call LAPACK, running at once, deadlock the same way: on
+two CPU devices, or on one, started by two threads of the caller (measured
+on 2 cores: two threads each running the LAPACK critical search on 64
+points hung within the first two calls, every time). So
+:func:`squealjax.kernels.batching.evaluate` runs such kernels one chunk at a
+time, and holds :data:`LAPACK_LOCK` (a process-wide lock) while it does, as
+does every other caller of a LAPACK program (:mod:`squealjax.timedomain`'s
+solve).
 """
 
 from __future__ import annotations
 
+import threading
+
 import jax
 import jax.numpy as jnp
+
+#: Held while a program that may call LAPACK runs (see the module
+#: docstring): one such program at a time in the process, whichever thread
+#: starts it. Re-entrant, so a caller that holds it may call the API.
+LAPACK_LOCK = threading.RLock()
 
 
 def after(value, *prerequisites):
