@@ -135,3 +135,46 @@ def test_every_parameter_works_as_a_keyword(name):
         value, status, _ = R.model_critical(name, over, lo, hi, {}, defaults)
         assert res.status == status[0]
         np.testing.assert_allclose(res.value, value[0], rtol=1e-9, equal_nan=True)
+
+
+def test_structural_zeros_stay_out_of_the_fast_kernels_arithmetic_and_change_no_answer():
+    # von Wagner's M is diag(Theta, Theta): Model.entries gives its off-diagonal
+    # entries as the Python number 0, which the elementwise kernels leave out.
+    # The same model with those zeros as arrays (0 * Theta) must classify as
+    # it does, bit for bit, and find the same critical speeds.
+    import dataclasses
+
+    from squealjax.models._base import matrix, unregister
+    from squealjax.models.vonwagner import _matrices
+
+    vw = sj.model("vonwagner")
+    M, _, _ = vw.entries(vw.resolve({})[0])
+    assert M[1] == 0.0 and M[2] == 0.0 and not hasattr(M[1], "shape")
+    assert hasattr(M[0], "shape")
+
+    def dense(p):
+        _, D, K = _matrices(p)
+        z = jnp.asarray(p["Theta"], jnp.float64) * 0.0  # an array (a runtime value in a kernel)
+        return matrix([[p["Theta"], z], [z, p["Theta"]]]), D, K
+
+    twin = sj.register(dataclasses.replace(vw, name="vonwagner-dense-zeros", matrices=dense), replace=True)
+    try:
+        _compare_twins(vw, twin)
+    finally:
+        unregister(twin.name)
+
+
+def _compare_twins(vw, twin):
+    M2, _, _ = twin.entries(twin.resolve({})[0])
+    assert hasattr(M2[1], "shape")
+    rng = np.random.default_rng(11)
+    pts = {"k": rng.uniform(2e6, 1e7, 4096), "N0": rng.uniform(500, 6000, 4096), "mu": rng.uniform(0.1, 0.9, 4096),
+           "r": rng.uniform(0.08, 0.16, 4096), "Omega": rng.uniform(1.0, 100.0, 4096)}
+    np.testing.assert_array_equal(sj.is_stable(vw.name, **pts), sj.is_stable(twin.name, **pts))
+    crit = {k: v for k, v in pts.items() if k != "Omega"}
+    a = sj.critical_result(vw.name, "Omega", 1e-2, 1e4, **crit)
+    b = sj.critical_result(twin.name, "Omega", 1e-2, 1e4, **crit)
+    np.testing.assert_array_equal(a.status, b.status)
+    # 1e-11: the same search; a multiply-add XLA contracts differently without
+    # the zero terms moves a coefficient by an ulp, and an ITP step with it
+    np.testing.assert_allclose(a.value, b.value, rtol=1e-11)

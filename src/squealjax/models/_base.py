@@ -301,7 +301,9 @@ _LAURENT = "laurent"
 class Unstacked:
     """A matrix kept as its entries (what :func:`matrix` returns inside
     :meth:`Model.entries`). ``flat``: the entries in row-major order, float64
-    arrays broadcast to one shape. Converts to the stacked array on demand."""
+    arrays broadcast to one shape, except structural zeros (entries the
+    builder wrote as the number 0), which are the Python float ``0.0``
+    (:func:`is_zero`). Converts to the stacked array on demand."""
 
     def __init__(self, flat: tuple[jnp.ndarray, ...], ncols: int):
         self.flat = flat
@@ -309,11 +311,17 @@ class Unstacked:
 
     def stacked(self) -> jnp.ndarray:
         c = self.ncols
-        rows = [jnp.stack(self.flat[i * c : (i + 1) * c], axis=-1) for i in range(len(self.flat) // c)]
+        flat = jnp.broadcast_arrays(*(jnp.asarray(e, dtype=jnp.float64) for e in self.flat))
+        rows = [jnp.stack(flat[i * c : (i + 1) * c], axis=-1) for i in range(len(flat) // c)]
         return jnp.stack(rows, axis=-2)
 
     def __jax_array__(self) -> jnp.ndarray:
         return self.stacked()
+
+
+def is_zero(x) -> bool:
+    """Whether ``x`` is a structural zero: a Python number equal to 0 (not an array)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and x == 0
 
 
 def matrix(rows: list[list[object]]) -> jnp.ndarray:
@@ -326,7 +334,14 @@ def matrix(rows: list[list[object]]) -> jnp.ndarray:
     if mode == _LAURENT:
         return Unstacked(tuple(Laurent.lift(e) for row in rows for e in row), len(rows[0]))
     if mode:
-        flat = jnp.broadcast_arrays(*(jnp.asarray(e, dtype=jnp.float64) for row in rows for e in row))
+        # Structural zeros (entries written as the number 0) stay Python
+        # zeros: the elementwise kernels leave their products out instead of
+        # multiplying by a zero array (XLA keeps x * 0 for floats: NaN).
+        entries = [e for row in rows for e in row]
+        keep = [i for i, e in enumerate(entries) if not is_zero(e)]
+        flat: list = [0.0] * len(entries)
+        for i, v in zip(keep, jnp.broadcast_arrays(*(jnp.asarray(entries[i], dtype=jnp.float64) for i in keep))):
+            flat[i] = v
         return Unstacked(tuple(flat), len(rows[0]))
     flat = [jnp.asarray(e, dtype=jnp.float64) for row in rows for e in row]
     flat = jnp.broadcast_arrays(*flat)
