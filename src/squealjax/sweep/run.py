@@ -100,8 +100,11 @@ MAX_KERNEL_CHUNK = 32768
 #: the faster critical kernel of session 17, uncompressed, 1.21-1.27x with
 #: 131072 points a call, 1.14-1.15x with 262144, 1.15x with 524288; gzip
 #: 1.50-1.57x for all three, its compression competing with the kernel for
-#: the two cores). The chunks stay the file's units (written, marked done
-#: and resumed one by one); results do not depend on the grouping.
+#: the two cores; 1.30x since the writer deflates the chunks itself, see
+#: squealjax.io.deflate). Calls of 262144 points take what one call of 2^20
+#: does (0.256 against 0.259 s, best of 5). The chunks stay the file's units
+#: (written, marked done and resumed one by one); results do not depend on
+#: the grouping.
 GROUP_POINTS = 262144
 MAX_GROUP = 4
 
