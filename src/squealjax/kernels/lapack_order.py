@@ -22,7 +22,7 @@ calls in it are unordered.
 Two programs that call LAPACK, running at once, deadlock the same way: on
 two CPU devices, or on one, started by two threads of the caller (measured
 on 2 cores: two threads each running the LAPACK critical search on 64
-points hung within the first two calls, every time). So
+points hung in 5 of 5 runs, within their first two calls). So
 :func:`squealjax.kernels.batching.evaluate` runs such kernels one chunk at a
 time, and holds :data:`LAPACK_LOCK` (a process-wide lock) while it does, as
 does every other caller of a LAPACK program (:mod:`squealjax.timedomain`'s

@@ -223,8 +223,8 @@ def _zero(x):
     gives as the Python number 0 (the model wrote it so). Its products are
     left out of the sums below (the same values: they add only signed zeros;
     tier 1 on von Wagner's diagonal M: 330 -> 300 operations a point, 2-5%
-    faster on one core)."""
-    return isinstance(x, (int, float)) and x == 0
+    faster on one core). As :func:`squealjax.models._base.is_zero`."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and x == 0
 
 
 def _total(terms):
@@ -362,7 +362,7 @@ def _minv_products(M, D, K, a4):
     """Entries of ``M^-1 K`` and ``M^-1 D`` by the explicit 2 x 2 inverse."""
     m11, m12, m21, m22 = _entries(M)
     inv = 1.0 / a4
-    i11, i12, i21, i22 = (0.0 if _zero(m) else sg * m * inv for m, sg in ((m22, 1), (m12, -1), (m21, -1), (m11, 1)))
+    i11, i12, i21, i22 = (0.0 if _zero(m) else m * inv for m in (m22, -m12, -m21, m11))  # -0.0 is a zero too
 
     def dot(a, x, b, y):
         return _total([u * v for u, v in ((a, x), (b, y)) if not (_zero(u) or _zero(v))])
