@@ -136,6 +136,7 @@ import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
 from squealjax.kernels import state
+from squealjax.models._base import is_zero
 
 _EPS = float(jnp.finfo(jnp.float64).eps)
 _TINY = float(jnp.finfo(jnp.float64).tiny)
@@ -218,13 +219,11 @@ def _entries(X):
     return X[..., 0, 0], X[..., 0, 1], X[..., 1, 0], X[..., 1, 1]
 
 
-def _zero(x):
-    """A structural zero: an entry that :meth:`squealjax.models.Model.entries`
-    gives as the Python number 0 (the model wrote it so). Its products are
-    left out of the sums below (the same values: they add only signed zeros;
-    tier 1 on von Wagner's diagonal M: 330 -> 300 operations a point, 2-5%
-    faster on one core). As :func:`squealjax.models._base.is_zero`."""
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and x == 0
+# A structural zero: an entry that squealjax.models.Model.entries gives as
+# the Python number 0 (the model wrote it so). Its products are left out of
+# the sums below (the same values: they add only signed zeros; tier 1 on von
+# Wagner's diagonal M: 330 -> 300 operations a point, 2-5% faster on one core).
+_zero = is_zero
 
 
 def _total(terms):
