@@ -367,6 +367,70 @@ def test_refined_classification_equals_two_passes(monkeypatch, name, chunk, refi
     assert name != "popp" or still_open.size > 10
 
 
+def _two_pass_codes(mdl, values, shape):
+    """Tier 1 (checked) everywhere, then tier 1b on what it leaves open: separate programs."""
+    code = batching.evaluate(quartic.hurwitz_class_checked, (mdl,), values, shape)
+    open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+    later = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape, at=open_)
+    return code, open_, later
+
+
+@pytest.mark.parametrize("name, n", [("vonwagner", 1 << 16), ("vonwagner", 1000), ("popp", 20000),
+                                     ("shin", 20000)])
+def test_refined_program_decides_what_tier_1_then_tier_1b_decide(name, n):
+    # tier 1b inside the chunk's program, on at most REFINE_PICKS open points a
+    # group of REFINE_GROUP: every point it ran on gets tier 1b's own code, the
+    # others keep tier 1's; chunks of 16384 (and 1000 points: groups padded)
+    p = R.random_params(name, np.random.default_rng(12), n)
+    if name == "vonwagner":
+        p = dict(p, d=np.where(np.arange(n) % 7 == 0, 0.0, 1.0) * p.get("d", 1.0))  # undamped points too
+    mdl = model(name)
+    values, shape = mdl.resolve(p)
+    code, open_, later = _two_pass_codes(mdl, values, shape)
+    refined = batching.evaluate(quartic.hurwitz_class_refined, (mdl,), values, shape, 16384, looped=True)
+    ran = np.isin(refined, (quartic.CLASS_OPEN_1B, quartic.CLASS_UNSTABLE)) & (code == quartic.CLASS_OPEN)
+    closed = code != quartic.CLASS_OPEN
+    np.testing.assert_array_equal(refined[closed], code[closed])
+    expected = np.where(later == quartic.CLASS_OPEN, quartic.CLASS_OPEN_1B, later)
+    at = np.flatnonzero(ran[open_])
+    np.testing.assert_array_equal(refined[open_[at]], expected[at])
+    # what tier 1b did not run on: tier 1's open points past the first
+    # REFINE_PICKS of a group, no others
+    skipped = np.flatnonzero(refined == quartic.CLASS_OPEN)
+    assert np.all(code[skipped] == quartic.CLASS_OPEN)
+    group = np.arange(n) // quartic.REFINE_GROUP
+    rank = np.zeros(n, int)
+    for g in np.unique(group[open_]):
+        members = open_[group[open_] == g]
+        rank[members] = np.arange(members.size)
+    np.testing.assert_array_equal(np.sort(skipped), open_[rank[open_] >= quartic.REFINE_PICKS])
+    assert open_.size > 0 and (name != "vonwagner" or n < 5000 or skipped.size > 0)
+
+
+def test_refined_kernel_per_point_and_in_odd_batches():
+    # alone (no vmap) a point gets tier 1b wherever tier 1 leaves it open; a
+    # batch of 45 (not a multiple of the group) and one of every parameter
+    # scalar give the codes of the same points in a chunk
+    mdl = model("vonwagner")
+    p = R.random_params("vonwagner", np.random.default_rng(13), 4096)
+    values, shape = mdl.resolve(p)
+    code, open_, later = _two_pass_codes(mdl, values, shape)
+    i = int(open_[0])
+    point = {k: (v[i] if v.ndim else v) for k, v in values.items()}
+    with sj._precision.float64():
+        alone = int(quartic.hurwitz_class_refined(mdl, point))
+        want = quartic.CLASS_OPEN_1B if later[0] == quartic.CLASS_OPEN else int(later[0])
+        assert alone == want
+        sl = slice(i, i + 45)
+        batch = {k: (v[sl] if v.ndim else v) for k, v in values.items()}
+        in_axes = ({k: (0 if v.ndim else None) for k, v in batch.items()},)
+        odd = np.asarray(jax.jit(jax.vmap(lambda q: quartic.hurwitz_class_refined(mdl, q), in_axes=in_axes))(batch))
+        repeated = np.asarray(jax.vmap(lambda _: quartic.hurwitz_class_refined(mdl, point))(np.arange(3)))
+    assert odd[0] == want and np.array_equal(repeated, [want] * 3)
+    closed = code[sl] != quartic.CLASS_OPEN
+    np.testing.assert_array_equal(odd[closed], code[sl][closed])
+
+
 def test_codes_of_the_classification_kernel():
     assert {quartic.CLASS_STABLE, quartic.CLASS_UNSTABLE, quartic.CLASS_OPEN} == {0, 1, 2}
     M, D, K = R.matrices("vonwagner", {}, R.PAPER_DEFAULTS)

@@ -78,7 +78,7 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
     assert int(one["count"]) == 1 and int(two["count"]) == 2
     assert all(d == {0} for d in one["devices"].values())
     # chunks of every LAPACK-free kernel dealt out to both devices in turn ...
-    for name in ("critical_point_hurwitz_h3", "eigenvalues_checked", "hurwitz_class_checked"):
+    for name in ("critical_point_hurwitz_h3", "eigenvalues_checked", "hurwitz_class_refined"):
         assert two["devices"][name] == {0, 1}, name
     # ... and the LAPACK reference kernel kept on one
     assert two["devices"]["eigenvalue_indicator"] == {0}

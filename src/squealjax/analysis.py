@@ -241,25 +241,29 @@ class Options:
         raises :meth:`Model.check_value`'s ParameterError before the last
         stage runs.
 
-        Stages: tier 1 alone everywhere (one fused loop); tier 1b (with an
-        estimated condition number) where tier 1 left the point open (~3% of
-        random von Wagner points: growth rates between the rounding tolerance
-        and its kappa cap), started on each tier-1 chunk's open points as it
-        finishes (:func:`batching.evaluate_refined`; open points are in
-        bounds); the tiered indicator on what is still open (~0 of von
-        Wagner's points).
+        Stages: tier 1 everywhere, and tier 1b (with an estimated condition
+        number) on most of the points it leaves open (~3% of random von
+        Wagner points: growth rates between the rounding tolerance and its
+        kappa cap), both in each chunk's one program
+        (:func:`quartic.hurwitz_class_refined`); tier 1b again on the open
+        points that program had no room for (~0.2% of von Wagner's), started
+        on each chunk's as it finishes (:func:`batching.evaluate_refined`;
+        open points are in bounds); the tiered indicator on what is still
+        open (~0 of von Wagner's).
 
         Returns:
             ``(code, open_counts)``: flat int8 :data:`quartic.CLASS_STABLE` /
-            :data:`quartic.CLASS_UNSTABLE` per point, and the points left open
-            after tier 1 and after tier 1b.
+            :data:`quartic.CLASS_UNSTABLE` per point, and how many points the
+            chunks' programs left to the second tier-1b pass and how many
+            tier 1b left to the tiered indicator.
         """
         with float64():
             code, open_, first_open = batching.evaluate_refined(
-                quartic.hurwitz_class_checked, quartic.hurwitz_class_1b, (model,), values, shape,
+                quartic.hurwitz_class_refined, quartic.hurwitz_class_1b, (model,), values, shape,
                 self.stability_chunk_size, quartic.CLASS_OPEN, looped=True)
             if (code == quartic.CLASS_INVALID).any():
                 _raise_out_of_bounds(model, values)
+            open_ = np.union1d(open_, np.flatnonzero(code == quartic.CLASS_OPEN_1B))
             counts = (first_open, int(open_.size))
             if open_.size:
                 margin = batching.evaluate(self.indicator(model), (model,), values, shape, self.chunk_size, at=open_,

@@ -242,18 +242,26 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     stable, first, best = timed(lambda: sj.is_stable("vonwagner", **points), reps)
     ref_stable, rfirst, rbest = timed(lambda: sj.Options(method="eigenvalues").is_stable("vonwagner", **points), 0)
     disagree = int(np.sum(stable != ref_stable))
-    # which stage of is_stable decides: tier 1, tier 1b on its open points, the tiered indicator on the rest
+    # which stage of is_stable decides: tier 1, tier 1b on its open points (in
+    # the chunk's program, or after it where the program had no room), the
+    # tiered indicator on the rest
     mdl_s = sj.model("vonwagner")
-    _, (open1, open1b) = sj.Options().stability_codes(mdl_s, *mdl_s.resolve(points))
-    tier_share = {"open_after_tier1": open1 / n, "open_after_tier1b": open1b / n}
+    values_s, shape_s = mdl_s.resolve(points)
+    _, (open_host, open1b) = sj.Options().stability_codes(mdl_s, values_s, shape_s)
+    with jax.enable_x64(True):
+        tier1_codes = batching.evaluate(quartic.hurwitz_class, (mdl_s,), values_s, shape_s,
+                                        batching.CLASSIFICATION_CHUNK_SIZE, looped=True)
+    tier_share = {"open_after_tier1": float(np.mean(tier1_codes == quartic.CLASS_OPEN)),
+                  "open_after_program": open_host / n, "open_after_tier1b": open1b / n}
     row("squealjax is_stable (auto: tier 1, 1b, tiered)", "stability", n, first, best,
         accuracy={"disagreements": disagree, **tier_share},
-        note="public API (checks, chunking, padding): tier-1 class everywhere, tiered indicator on its open points")
-    # the compiled tier-1 classification alone, on device arrays, chunk by chunk
+        note="public API (checks, chunking, padding): tier 1 and tier 1b in each chunk's program, tier 1b "
+        "again on the open points it had no room for, the tiered indicator on what is left")
+    # the compiled chunk program alone, on device arrays, chunk by chunk
     tier1 = kernel_alone("stability", points, reps)
-    row("tier-1 classification kernel alone (device arrays)", "stability", tier1["points"], tier1["first_s"],
-        tier1["best_s"], accuracy={"open_fraction": tier_share["open_after_tier1"]},
-        note=f"the API's chunk program of quartic.hurwitz_class (looped), chunks of {tier1['chunk']} "
+    row("tier-1 + 1b chunk program alone (device arrays)", "stability", tier1["points"], tier1["first_s"],
+        tier1["best_s"], accuracy={"open_fraction": tier_share["open_after_program"]},
+        note=f"the API's chunk program of quartic.hurwitz_class_refined (looped), chunks of {tier1['chunk']} "
         f"over {tier1['devices']} device(s), no Python checks or copies; open points not decided")
     row("squealjax is_stable (method='eigenvalues')", "stability", n, rfirst, rbest,
         note="LAPACK geev with eigenvectors (the reference rule); timed once")
@@ -315,7 +323,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 
 #: The per-point kernels behind each public call, as :func:`kernel_alone` runs them.
 KERNELS_ALONE = {
-    "stability": "quartic.hurwitz_class (tier 1)",
+    "stability": "quartic.hurwitz_class_refined (tier 1, tier 1b on most of its open points)",
     "eigenvalues": "pair_roots.eigenvalues",
     "critical": "critical_hurwitz.constant_sign on every point + the scan kernels (critical_point_hurwitz_h3 "
                 "on its SIGN_CHANGES points, critical_point_hurwitz on SIGN_UNKNOWN; Omega in 1e-2..1e4, "
@@ -372,7 +380,7 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
                 "points_per_s": 1.0 / per_point, "constant_sign_points_per_s": sign["points_per_s"],
                 "scanned_share": float(np.mean(np.isin(codes, list(critical_hurwitz.SCAN_KERNELS))))}
     else:
-        point_fn = quartic.hurwitz_class if kind == "stability" else pair_roots.eigenvalues
+        point_fn = quartic.hurwitz_class_refined if kind == "stability" else pair_roots.eigenvalues
         static, looped = (mdl,), True
         values, _ = mdl.resolve(points)
         chunk = batching.CLASSIFICATION_CHUNK_SIZE if kind == "stability" else batching.DEFAULT_CHUNK_SIZE

@@ -129,6 +129,7 @@ uses the sign) but not secant-type root finding.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -1120,6 +1121,99 @@ def hurwitz_class_checked(model, params):
 def hurwitz_class_1b(model, params):
     """Per-point kernel: :func:`tier1b_class` of a 2-DOF model at ``params``."""
     return tier1b_class(*model.entries(params))
+
+
+#: :func:`hurwitz_class_refined`: a point tier 1b ran on and left open too
+#: (decide it with the tiered indicator), where :data:`CLASS_OPEN` says tier
+#: 1b has not run on it.
+CLASS_OPEN_1B = 4
+#: :func:`hurwitz_class_refined` batched: tier 1b runs, in the same program,
+#: on at most REFINE_PICKS open points of each group of REFINE_GROUP
+#: consecutive points. Tier 1 leaves ~3% of random von Wagner points open
+#: (~1 a group), so 2 of 32 take ~88% of them for tier 1b slots of 6.25% of
+#: the points (each slot ~3x a point's tier 1, whether a point fills it or not);
+#: a group with more open points leaves the rest :data:`CLASS_OPEN`.
+REFINE_GROUP = 32
+REFINE_PICKS = 2
+
+
+def _refined_point(model, params):
+    """One point: :func:`hurwitz_class_checked`, then :func:`tier1b_class` where it is open."""
+    code = hurwitz_class_checked(model, params)
+    later = hurwitz_class_1b(model, params)
+    return jnp.where(code == CLASS_OPEN, jnp.where(later == CLASS_OPEN, CLASS_OPEN_1B, later), code).astype(jnp.int8)
+
+
+def _picked(flags, group, picks):
+    """``(index, valid)``, each ``(picks * m,)`` for ``m = len(flags) / group``:
+    the flat indices of the first ``picks`` True entries of each group of
+    ``group`` consecutive ``flags`` (``len(flags)`` a multiple of ``group``),
+    an index of the group where it has fewer (``valid`` False there).
+
+    No prefix sum: XLA's CPU cumsum costs ~13 ns an element (~1 ms a 65536
+    chunk, as much as tier 1), the ``picks`` masked minimum reductions over
+    the groups ~1 ns a point each."""
+    rows = flags.shape[0] // group
+    flags = flags.reshape(rows, group)
+    column = jnp.arange(group, dtype=jnp.int32)
+    previous = jnp.full((rows, 1), -1, jnp.int32)
+    chosen = []
+    for _ in range(picks):
+        previous = jnp.min(jnp.where(flags & (column > previous), column, group), axis=1, keepdims=True)
+        chosen.append(previous)
+    chosen = jnp.concatenate(chosen, axis=1)  # (rows, picks)
+    index = jnp.arange(rows, dtype=jnp.int32)[:, None] * group + jnp.minimum(chosen, group - 1)
+    return index.reshape(-1), (chosen < group).reshape(-1)
+
+
+@functools.lru_cache(maxsize=None)
+def _refined_kernel(model):
+    """:func:`hurwitz_class_refined`'s custom-vmapped function of ``params`` for ``model``."""
+    kernel = custom_vmap(lambda params: _refined_point(model, params))
+
+    @kernel.def_vmap
+    def batched(axis_size, in_batched, params):
+        axes = {k: 0 if b else None for k, b in in_batched[0].items()}
+        if not any(in_batched[0].values()):  # the same point axis_size times
+            return jnp.broadcast_to(_refined_point(model, params), (axis_size,)), True
+        code = jax.vmap(lambda p: hurwitz_class_checked(model, p), in_axes=(axes,))(params)
+        if axis_size == 0:
+            return code, True
+        width = -(-axis_size // REFINE_GROUP) * REFINE_GROUP
+        flags = jnp.pad(code == CLASS_OPEN, (0, width - axis_size))
+        index, valid = _picked(flags, REFINE_GROUP, REFINE_PICKS)
+        index = jnp.minimum(index, axis_size - 1)  # a padded group's picks: a point of the batch, not used
+        sub = {k: (v[index] if axes[k] == 0 else v) for k, v in params.items()}
+        later = jax.vmap(lambda p: hurwitz_class_1b(model, p), in_axes=(axes,))(sub)
+        later = jnp.where(later == CLASS_OPEN, CLASS_OPEN_1B, later).astype(code.dtype)
+        # where a group had fewer open points the index repeats one: dropped, not written twice
+        return code.at[jnp.where(valid, index, axis_size)].set(later, mode="drop"), True
+
+    return kernel
+
+
+def hurwitz_class_refined(model, params):
+    """Per-point kernel: tier 1 with the parameter checks
+    (:func:`hurwitz_class_checked`) and tier 1b (:func:`tier1b_class`) on
+    what it leaves open, in one program: int8 :data:`CLASS_STABLE`,
+    :data:`CLASS_UNSTABLE`, :data:`CLASS_INVALID`, :data:`CLASS_OPEN_1B`
+    (tier 1b ran, still open) or :data:`CLASS_OPEN` (tier 1b did not run).
+
+    Alone, a point gets tier 1b wherever tier 1 leaves it open. Under
+    ``vmap`` a custom batching rule runs tier 1 on the whole batch and tier
+    1b only on up to :data:`REFINE_PICKS` open points of each group of
+    :data:`REFINE_GROUP` (gathered; a group's further open points stay
+    :data:`CLASS_OPEN`, for the caller's own tier-1b pass). Where tier 1b
+    runs it gives the code it gives alone (each is elementwise), so every
+    code but the two open ones is the same as tier 1 then tier 1b.
+
+    Why in the program: tier 1b's points handed over by the calling thread
+    cost it ~7 ms a call of 2^20 von Wagner points (finding the open points
+    in each chunk, gathering six parameters at them at ~7 ns an element of
+    cache misses, 8 more dispatches), CPU time the two compute threads of a
+    two-core machine lose; here the gather reads a chunk still in cache.
+    """
+    return _refined_kernel(model)(params)
 
 
 def _point_indicator(M, D, K):
