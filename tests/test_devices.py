@@ -305,7 +305,8 @@ def test_spread_kernels_call_no_lapack(name):
     mdl = sj.model(name)
     # the walk finds LAPACK where it is: the reference kernel
     assert "eig" in _kernel_primitives(pointwise.eigenvalues, (mdl,), mdl)
-    for fn in (quartic.hurwitz_class, quartic.hurwitz_class_checked, quartic.hurwitz_class_1b, pair_roots.eigenvalues,
+    for fn in (quartic.hurwitz_class, quartic.hurwitz_class_checked, quartic.hurwitz_class_1b,
+               quartic.hurwitz_class_refined, pair_roots.eigenvalues,
                pair_roots.least_stable):
         assert not LAPACK_PRIMITIVES & _kernel_primitives(fn, (mdl,), mdl), fn.__name__
     over = next(p for p in ("Omega", "mu", "alpha") if p in mdl.parameter_names)
