@@ -433,6 +433,8 @@ def test_refined_kernel_per_point_and_in_odd_batches():
 
 def test_codes_of_the_classification_kernel():
     assert {quartic.CLASS_STABLE, quartic.CLASS_UNSTABLE, quartic.CLASS_OPEN} == {0, 1, 2}
+    # Options.stability_codes finds both by one comparison: the only codes above CLASS_OPEN
+    assert {quartic.CLASS_INVALID, quartic.CLASS_OPEN_1B} == {3, 4}
     M, D, K = R.matrices("vonwagner", {}, R.PAPER_DEFAULTS)
     assert int(quartic.tier1_class(M, D, K)) == quartic.CLASS_STABLE  # 5 pi rad/s < 29.8
     M, D, K = R.matrices("vonwagner", {"Omega": 100.0}, R.PAPER_DEFAULTS)

@@ -261,9 +261,11 @@ class Options:
             code, open_, first_open = batching.evaluate_refined(
                 quartic.hurwitz_class_refined, quartic.hurwitz_class_1b, (model,), values, shape,
                 self.stability_chunk_size, quartic.CLASS_OPEN, looped=True)
-            if (code == quartic.CLASS_INVALID).any():
+            # the codes above CLASS_OPEN (CLASS_INVALID, CLASS_OPEN_1B) in one pass over all of them
+            marked = np.flatnonzero(code > quartic.CLASS_OPEN)
+            if (code[marked] == quartic.CLASS_INVALID).any():
                 _raise_out_of_bounds(model, values)
-            open_ = np.union1d(open_, np.flatnonzero(code == quartic.CLASS_OPEN_1B))
+            open_ = np.union1d(open_, marked)
             counts = (first_open, int(open_.size))
             if open_.size:
                 margin = batching.evaluate(self.indicator(model), (model,), values, shape, self.chunk_size, at=open_,
