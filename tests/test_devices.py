@@ -86,10 +86,12 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
         np.testing.assert_array_equal(one[key], two[key], err_msg=key)  # bit for bit: same code, same CPU
     if devices._has_avx512() and devices._jaxlib_version() >= devices.VECTOR_WIDTH_SINCE:
         # LLVM's own vector width (256 bits) instead of squealjax's 512: how many
-        # points one instruction holds changes no point's arithmetic
-        narrow = _run("2", tmp_path, "narrow", env_extra={"XLA_FLAGS": f"--{devices.VECTOR_WIDTH_OPTION}=256"})
+        # points one instruction holds changes no point's arithmetic. (One
+        # device, against `one`: two would compile every spread kernel twice
+        # more for a comparison that two == one above already extends.)
+        narrow = _run("1", tmp_path, "narrow", env_extra={"XLA_FLAGS": f"--{devices.VECTOR_WIDTH_OPTION}=256"})
         for key in ("value", "status", "changes", "lam", "stable"):
-            np.testing.assert_array_equal(narrow[key], two[key], err_msg=key)
+            np.testing.assert_array_equal(narrow[key], one[key], err_msg=key)
     assert np.isfinite(one["value"]).sum() > 100  # the comparison covers real crossings
 
 
