@@ -203,17 +203,20 @@ def test_a_crossing_next_to_a_scan_value_is_decided_by_the_second_pass(monkeypat
     finite = np.isfinite(c[:-1]) & np.isfinite(c[1:])
     i = np.flatnonzero(finite & (np.sign(c[:-1] - x_j) != np.sign(c[1:] - x_j)))[0]
 
-    def k_for(target):  # bisection in k for Omega_crit(k) = target (construction only)
-        a, b = ks[i], ks[i + 1]
-        fa = float(sj.critical("vonwagner", "Omega", 1e-2, 1e4, k=a, **fixed)) - target
+    def k_for(targets):  # bisection in k for Omega_crit(k) = targets (construction only)
+        # all targets in one call a step: the program the test's own call of
+        # these 4 points compiles anyway (scalar calls would compile another)
+        a, b = np.full(targets.shape, ks[i]), np.full(targets.shape, ks[i + 1])
+        fa = sj.critical("vonwagner", "Omega", 1e-2, 1e4, k=a, **fixed) - targets
         for _ in range(50):
             m = np.sqrt(a * b)
-            fm = float(sj.critical("vonwagner", "Omega", 1e-2, 1e4, k=m, **fixed)) - target
-            a, fa, b = (m, fm, b) if np.sign(fm) == np.sign(fa) else (a, fa, m)
+            fm = sj.critical("vonwagner", "Omega", 1e-2, 1e4, k=m, **fixed) - targets
+            same = np.sign(fm) == np.sign(fa)
+            a, fa, b = np.where(same, m, a), np.where(same, fm, fa), np.where(same, b, m)
         return np.sqrt(a * b)
 
     deltas = np.array([1e-6, 2e-6, -1e-6, 1e-8])  # crossing at x_j (1 - delta)
-    p = dict(k=np.array([k_for(x_j * (1 - d)) for d in deltas]), **fixed)
+    p = dict(k=k_for(x_j * (1 - deltas)), **fixed)
     mdl = model("vonwagner")
     values, shape = mdl.resolve(p, exclude=("Omega",))
     static = (mdl, "Omega", scan, search.is_log(1e-2, 1e4), search.rtol)
