@@ -17,6 +17,21 @@ turns it on for a subprocess of its own (``tests/test_compilation_cache.py``).
 slow 2-core machine, within its noise, as the cache saves XLA's compiling
 but not JAX's tracing, and one worker crashed inside JAX's cache write.)
 
+Where the suite's time goes (measured on a 2-vCPU Xeon @ 2.00GHz, where
+the whole suite takes ~38 minutes): compiling. In tests/test_eigenvalues.py
+and tests/test_models.py, 99% of the time is JAX's compile events (XLA's
+backend compile 76%, tracing 18%, lowering 5%); the arithmetic is ~1%. The
+programs are nearly all distinct (with a persistent cache on, 4 of
+tests/test_critical.py's 68 compilations and 15 of tests/test_laurent.py's
+295 were hits), because a program is specific to the kernel, the model, the
+set of parameters that vary and the chunk length. XLA flags were tried
+(--xla_llvm_disable_expensive_passes, --xla_backend_optimization_level=1,
+thunk runtime and fusion emitters off): within noise, except optimisation
+level 0 (21 -> 13.5 s of backend compile in one trial), which changes
+critical values by up to 5e-11 relative and
+so would not test the code users run. A test is cheaper when it reuses
+the shapes and parameter sets other calls of the same test compile anyway.
+
 Memory mappings. A test process compiles hundreds of XLA programs, each
 holding a few hundred memory mappings while JAX caches it; at Linux's
 limit (vm.max_map_count, 65530) XLA's compiler crashes the process (seen
