@@ -28,9 +28,9 @@ set of parameters that vary and the chunk length. XLA flags were tried
 (--xla_llvm_disable_expensive_passes, --xla_backend_optimization_level=1,
 thunk runtime and fusion emitters off): within noise, except optimisation
 level 0 (21 -> 13.5 s of backend compile in one trial), which changes
-critical values by up to 5e-11 relative and
-so would not test the code users run. A test is cheaper when it reuses
-the shapes and parameter sets other calls of the same test compile anyway.
+critical values by up to 5e-11 relative and so would not test the code
+users run. A test is cheaper when it reuses the shapes and parameter sets
+that other calls of the same test compile anyway.
 
 Memory mappings. A test process compiles hundreds of XLA programs, each
 holding a few hundred memory mappings while JAX caches it; at Linux's
