@@ -161,6 +161,10 @@ def test_derived_wobbling_disk_equals_builtin_vonwagner(disk):
         np.testing.assert_allclose(sj.eigenvalues("vonwagner-derived", Theta=0.2),
                                    sj.eigenvalues("vonwagner", Theta=0.2), rtol=1e-12)
         pts = random_points("vonwagner", 40, seed=2, exclude=("Omega",))
+        # and the default point last (one batch: a scalar call would compile
+        # a program of its own for each model)
+        defaults = sj.model("vonwagner").defaults
+        pts = {k: np.append(v, defaults[k]) for k, v in pts.items()}
         ca = sj.critical("vonwagner", "Omega", 1e-2, 1e4, **pts)
         cb = sj.critical("vonwagner-derived", "Omega", 1e-2, 1e4, **pts)
         assert np.isfinite(ca).sum() > 20
@@ -169,9 +173,8 @@ def test_derived_wobbling_disk_equals_builtin_vonwagner(disk):
         # the matrices agree to rounding, not bitwise; the two-DOF critical search
         # ends where the Hurwitz value is rounding noise (~1e-11 relative)
         np.testing.assert_array_less(np.abs(ca[ok] - cb[ok]), 1e-10 * ca[ok])
-        # the default point, critical speed and its sensitivities
-        assert float(sj.critical("vonwagner-derived", "Omega", 1e-2, 1e4)) == pytest.approx(
-            float(sj.critical("vonwagner", "Omega", 1e-2, 1e4)), rel=1e-10)
+        # the default point: the paper's critical speed (29.77 rad/s), in both
+        assert cb[-1] == pytest.approx(ca[-1], rel=1e-10) and ca[-1] == pytest.approx(29.77, abs=0.01)
     finally:
         sj.unregister("vonwagner-derived")
 
