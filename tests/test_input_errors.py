@@ -217,6 +217,41 @@ def test_large_arrays_are_checked_inside_the_kernel_with_the_same_messages(funct
         assert sj.is_stable("vonwagner", k=good).shape == good.shape
 
 
+def test_large_arrays_of_a_critical_search_are_checked_by_its_pre_pass_before_any_scan(monkeypatch):
+    # the two-DOF search's constant-sign pre-pass checks arrays of more than
+    # PYTHON_CHECK_MAX_SIZE elements in its loop: the same messages as
+    # Model.check_value, raised before a scan kernel is started; where the
+    # pre-pass does not apply (Hoffmann's model) Python checks them first
+    from squealjax import analysis
+    from squealjax.kernels import batching, critical_hurwitz
+
+    n = analysis.PYTHON_CHECK_MAX_SIZE + 100
+    good_k, good_mu = np.linspace(1e6, 1e7, n + 1), np.full(n + 1, 0.5)
+    started = []
+    evaluate = batching.evaluate
+
+    def recording(point_fn, *args, **kwargs):
+        started.append(point_fn.__name__)
+        return evaluate(point_fn, *args, **kwargs)
+
+    monkeypatch.setattr(batching, "evaluate", recording)
+    cases = [
+        (dict(k=np.r_[good_k[:n], -1.0], mu=good_mu),
+         "'k' of model 'vonwagner' = -1.0 N/m is outside its physical range [0, inf)"),
+        (dict(k=good_k, mu=np.r_[good_mu[:n], np.nan]), "'mu' of model 'vonwagner' must be finite, got nan"),
+    ]
+    for params, message in cases:
+        with pytest.raises(sj.ParameterError) as info:
+            sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **params)
+        assert message in str(info.value)
+    assert started == ["constant_sign_checked"] * 2  # no scan kernel ran
+    assert not set(started) & {k.__name__ for k in critical_hurwitz.SCAN_KERNELS.values()}
+    started.clear()
+    with pytest.raises(sj.ParameterError, match="'k1' of model 'hoffmann' = -1.0 N/m is outside its physical range"):
+        sj.critical("hoffmann", "mu", 0.0, 1.0, k1=np.r_[np.full(n, 1.0), -1.0])
+    assert started == []
+
+
 def test_small_arrays_and_scalars_are_checked_before_anything_is_compiled():
     # a bad value in a small call gets its error at once, not after a first
     # compilation of the kernel (several seconds)

@@ -6,8 +6,10 @@ values and shapes that do not broadcast raise
 shapes are checked here, in Python, before anything is traced; the values'
 bounds too, except for arrays of more than :data:`PYTHON_CHECK_MAX_SIZE`
 elements on the fast two-DOF paths of :meth:`Options.is_stable`,
-:meth:`Options.eigenvalues` and :meth:`Options.least_stable`, whose compiled
-kernels check them in their own loop (a few comparisons a point instead of
+:meth:`Options.eigenvalues`, :meth:`Options.least_stable` and
+:meth:`Options.critical_result` (where its constant-sign pre-pass runs:
+:func:`~squealjax.kernels.critical_hurwitz.constant_sign_applies`),
+whose compiled kernels check them in their own loop (a few comparisons a point instead of
 passes over every array on the calling thread) and whose results are then
 discarded for the same error. The kernels run jitted and vmapped in float64
 over all points.
@@ -62,8 +64,9 @@ def _bounds_checked(point_fn):
     cores); in the kernel they are a few comparisons a point. One function per
     kernel, so its compilations are cached."""
 
-    def checked(model, params):
-        return point_fn(model, params), model.in_bounds(params)
+    def checked(model, *args):  # (model, *static, params), as batching.evaluate calls a kernel
+        *static, params = args
+        return point_fn(model, *static, params), model.in_bounds(params)
 
     checked.__name__ = checked.__qualname__ = f"{point_fn.__name__}_checked"
     return checked
@@ -294,10 +297,12 @@ class Options:
             raise ParameterError(
                 f"{over!r} is searched over (over={over!r}), so it cannot also be given as a parameter; remove it"
             )
-        values, shape = mdl.resolve(params, exclude=(over,))
         scan = tuple(float(x) for x in self.search.scan(lo, hi))
         log = self.search.is_log(lo, hi)
         indicator = self.indicator(mdl)
+        # where the constant-sign pre-pass runs, it checks large arrays' bounds in its loop
+        signs = indicator is quartic.hurwitz_indicator and critical_hurwitz.constant_sign_applies(mdl, over, scan)
+        values, shape = mdl.resolve(params, exclude=(over,), check_max_size=PYTHON_CHECK_MAX_SIZE if signs else None)
         static = (mdl, indicator, over, scan, log, self.search.bisection_steps(lo, hi))
         with float64():
             if indicator is not quartic.hurwitz_indicator:
@@ -307,7 +312,7 @@ class Options:
             # it cannot vouch for (rounding band, ill-conditioned crossings)
             # are searched again with the tiered indicator, as before.
             fast = (mdl, over, scan, log, self.search.rtol)
-            value, status, changes, fallback = self._critical_fast(mdl, over, scan, fast, values, shape)
+            value, status, changes, fallback = self._critical_fast(mdl, over, scan, fast, values, shape, signs)
             slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
             if slow.size:  # slow crossings: the same kernel with more ITP steps
                 v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
@@ -323,7 +328,7 @@ class Options:
         value, status, changes = (x.reshape(shape) for x in (value, status, changes))
         return CriticalResult(value, status, changes, over, lo, hi)
 
-    def _critical_fast(self, mdl, over, scan, fast, values, shape):
+    def _critical_fast(self, mdl, over, scan, fast, values, shape, signs):
         """The two-DOF fast search's first pass: flat ``(value, status,
         changes, fallback)`` arrays (fresh: the later passes write into them).
         Where :func:`critical_hurwitz.constant_sign` proves a point's sign
@@ -332,12 +337,19 @@ class Options:
         points where it proves every condition's sign but ``H3``'s
         (:data:`critical_hurwitz.SIGN_CHANGES`: the other half) are scanned
         on ``H3`` alone (:func:`critical_hurwitz.critical_point_hurwitz_h3`,
-        ~0.78 of the cost), and the rest by the general scan kernel."""
+        ~0.78 of the cost), and the rest by the general scan kernel.
+        ``signs``: whether the pre-pass applies
+        (:func:`critical_hurwitz.constant_sign_applies`); it then also checks
+        the bounds of arrays ``resolve`` left unchecked, and a bad value
+        raises before any scan runs."""
         n = math.prod(shape)
         args = (values, shape, self.chunk_size)
-        if critical_hurwitz.constant_sign_applies(mdl, over, scan):
-            sign = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, (mdl, over, scan), *args, spread=True,
-                                                size_growth=batching.CHEAP_SIZE_GROWTH)).reshape(-1)
+        if signs:
+            sign, ok = batching.evaluate(_bounds_checked(critical_hurwitz.constant_sign), (mdl, over, scan), *args,
+                                         spread=True, size_growth=batching.CHEAP_SIZE_GROWTH)
+            if not ok.all():
+                _raise_out_of_bounds(mdl, values)
+            sign = np.asarray(sign).reshape(-1)
         else:
             sign = np.full(n, critical_hurwitz.SIGN_UNKNOWN, np.int8)
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
@@ -345,9 +357,11 @@ class Options:
                 out = batching.evaluate(kernel, fast, *args, spread=True, size_growth=batching.CHEAP_SIZE_GROWTH)
                 # evaluate's outputs are fresh arrays of this call (no copy: ~14 MB for 2^20 points)
                 return tuple(np.asarray(x).reshape(-1) for x in out)
-        unstable = sign == critical_hurwitz.SIGN_UNSTABLE
-        value = np.where(unstable, float(scan[0]), np.nan)
-        status = np.where(unstable, Status.UNSTABLE_AT_LO, Status.STABLE).astype(np.int8)
+        # branch-free (np.where on these codes, random-looking, mispredicts:
+        # ~15 ms a 2^20 points on the calling thread, against ~4 ms)
+        unstable = (sign == critical_hurwitz.SIGN_UNSTABLE).view(np.int8)
+        value = np.array([np.nan, float(scan[0])]).take(unstable)
+        status = np.int8(Status.STABLE) + np.int8(Status.UNSTABLE_AT_LO - Status.STABLE) * unstable
         changes = np.zeros(n, np.int32)
         fallback = np.full(n, critical_hurwitz.FALLBACK_NONE, np.int8)
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():

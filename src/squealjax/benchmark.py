@@ -325,7 +325,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 KERNELS_ALONE = {
     "stability": "quartic.hurwitz_class_refined (tier 1, tier 1b on most of its open points)",
     "eigenvalues": "pair_roots.eigenvalues",
-    "critical": "critical_hurwitz.constant_sign on every point + the scan kernels (critical_point_hurwitz_h3 "
+    "critical": "critical_hurwitz.constant_sign (bounds-checked) on every point + the scan kernels (critical_point_hurwitz_h3 "
                 "on its SIGN_CHANGES points, critical_point_hurwitz on SIGN_UNKNOWN; Omega in 1e-2..1e4, "
                 "default search: 128 values, rtol 1e-12) on the shares it leaves",
 }
@@ -354,6 +354,7 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
     import jax
 
     import squealjax as sj
+    from squealjax import analysis
     from squealjax.kernels import batching, critical_hurwitz, pair_roots, quartic
 
     mdl = sj.model("vonwagner")
@@ -363,7 +364,8 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
         # same code for every point under vmap)
         values, shape = mdl.resolve({k: v for k, v in points.items() if k != "Omega"}, exclude=("Omega",))
         static = critical_static()
-        sign = _program_alone(critical_hurwitz.constant_sign, static[:3], False, values,
+        # the pre-pass as the API compiles it, with the bounds check of its inputs
+        sign = _program_alone(analysis._bounds_checked(critical_hurwitz.constant_sign), static[:3], False, values,
                               batching.DEFAULT_CHUNK_SIZE, reps)
         with jax.enable_x64(True):
             codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, static[:3], values, shape))
