@@ -449,6 +449,16 @@ def test_points_at_indices_are_gathered_chunk_by_chunk():
     assert np.all(arrays[0][n:] == arrays[0][n - 1])  # padded by the last point
     with pytest.raises(IndexError, match="out of range for 1000 points"):
         batching.evaluate(kernel, (2.0,), values, (40, 25), 64, at=np.array([3, 1000]))
+    # into=: each chunk written into the caller's full array at its points,
+    # every other point left as it was
+    full = np.full(1000, -7.0)
+    assert batching.evaluate(kernel, (2.0,), values, (40, 25), 64, at=at, into=full) is full
+    np.testing.assert_array_equal(full[at], whole[at])
+    untouched = np.ones(1000, bool)
+    untouched[at] = False
+    assert untouched.sum() == 1000 - np.unique(at % 1000).size and np.all(full[untouched] == -7.0)
+    with pytest.raises(ValueError, match="needs at="):
+        batching.evaluate(kernel, (2.0,), values, (40, 25), 64, into=full)
 
 
 def test_default_device_count_is_capped_by_cores_quota_and_maximum(monkeypatch):

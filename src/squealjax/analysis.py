@@ -130,11 +130,14 @@ class Options:
         search: scan and bisection settings of the critical-parameter search.
         chunk_size: maximum number of points per compiled kernel call
             (eigenvalues, critical parameters, ...).
-        stability_chunk_size: the same for :meth:`is_stable`'s
-            classification, whose points cost ~15 ns each, so that its
-            chunks amortise the ~0.2 ms a kernel call costs on its own
-            (65536: 1.9x faster than 16384 on 2^20 points, measured; 2^18
-            was slower again).
+        stability_chunk_size: the same for the cheap classifications:
+            :meth:`is_stable`'s, whose points cost ~15 ns each, and the
+            constant-sign pre-pass of :meth:`critical_result` (~40 ns), so
+            that their chunks amortise the ~0.2 ms a kernel call costs on
+            its own (is_stable: 65536 1.9x faster than 16384 on 2^20
+            points, 2^18 slower again; the pre-pass: 12 ms less of the
+            calling thread's CPU and 16 ms less wall time a 2^20-point
+            critical search; measured).
         method: stability indicator: ``"eigenvalues"`` (reference, LAPACK,
             any number of DOF), ``"hurwitz"`` (two-DOF fast path, see
             :mod:`squealjax.kernels.quartic`) or ``"auto"`` (the fastest
@@ -345,8 +348,9 @@ class Options:
         n = math.prod(shape)
         args = (values, shape, self.chunk_size)
         if signs:
-            sign, ok = batching.evaluate(_bounds_checked(critical_hurwitz.constant_sign), (mdl, over, scan), *args,
-                                         spread=True, size_growth=batching.CHEAP_SIZE_GROWTH)
+            sign, ok = batching.evaluate(_bounds_checked(critical_hurwitz.constant_sign), (mdl, over, scan), values,
+                                         shape, self.stability_chunk_size, spread=True,
+                                         size_growth=batching.CHEAP_SIZE_GROWTH)
             if not ok.all():
                 _raise_out_of_bounds(mdl, values)
             sign = np.asarray(sign).reshape(-1)
@@ -367,9 +371,8 @@ class Options:
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
             rest = np.flatnonzero(sign == code)
             if rest.size:
-                out = batching.evaluate(kernel, fast, *args, at=rest, spread=True,
-                                        size_growth=batching.CHEAP_SIZE_GROWTH)
-                value[rest], status[rest], changes[rest], fallback[rest] = out
+                batching.evaluate(kernel, fast, *args, at=rest, spread=True, size_growth=batching.CHEAP_SIZE_GROWTH,
+                                  into=(value, status, changes, fallback))
         return value, status, changes, fallback
 
     def critical(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> np.ndarray:

@@ -366,7 +366,7 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
         static = critical_static()
         # the pre-pass as the API compiles it, with the bounds check of its inputs
         sign = _program_alone(analysis._bounds_checked(critical_hurwitz.constant_sign), static[:3], False, values,
-                              batching.DEFAULT_CHUNK_SIZE, reps)
+                              batching.CLASSIFICATION_CHUNK_SIZE, reps)
         with jax.enable_x64(True):
             codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, static[:3], values, shape))
         per_point, first_s, out, scan = 1.0 / sign["points_per_s"], sign["first_s"], {}, sign

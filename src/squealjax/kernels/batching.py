@@ -324,6 +324,18 @@ class _Results:
                                self.arrays, piece)
 
 
+class _Scattered:
+    """:class:`_Results` for :func:`evaluate`'s ``into``: each chunk's
+    outputs written into the caller's full arrays at the points ``at``."""
+
+    def __init__(self, into, at: np.ndarray):
+        self.into, self.at = into, at
+
+    def put(self, start: int, piece) -> None:
+        idx = self.at[start : start + jax.tree_util.tree_leaves(piece)[0].shape[0]]
+        jax.tree_util.tree_map(lambda full, a: full.__setitem__(idx, a), self.into, piece)
+
+
 class _Layout:
     """How a call's parameters go to the compiled chunks (see :func:`compiled`).
 
@@ -487,6 +499,7 @@ def evaluate(
     min_chunk: int = 1,
     looped: bool = False,
     size_growth: int = 2,
+    into=None,
 ):
     """Evaluate ``point_fn(*static, point_params)`` at every point of ``shape``.
 
@@ -530,21 +543,33 @@ def evaluate(
             (LAPACK's, ~1 ms a point for a reference search), where padding
             costs more than compiling another length;
             :data:`CHEAP_SIZE_GROWTH` for cheap ones.
+        into: with ``at``, numpy arrays for the kernel's outputs (the same
+            tree, dtypes and per-point shapes) over all the flat points of
+            ``shape`` (e.g. a first pass's results): each chunk's outputs
+            are written into them at ``at`` as the chunk finishes, instead of
+            into arrays of ``len(at)`` points that the caller would then
+            scatter (for half of 2^20 points: the allocation and one more
+            pass over four outputs, on the calling thread).
 
     Returns:
         The kernel's outputs as numpy arrays of shape ``shape + per-point
         shape``, or ``(len(at),) + per-point shape`` with ``at``: fresh,
-        writable arrays of this call (a caller may write into them).
+        writable arrays of this call (a caller may write into them); with
+        ``into``, ``into`` itself.
     """
     layout = _Layout(params, shape, at)
+    if into is not None and layout.at is None:
+        raise ValueError("evaluate(into=...) needs at=...: the points to write")
     if layout.total == 0:  # no points (an empty axis)
         return _empty_outputs(point_fn, static, layout, looped)
     size = _chunk_length(layout.total, chunk_size, min_chunk, size_growth, spread)
     pipeline = _Pipeline(-(-layout.total // size), spread)
-    results = _Results(layout.total)
+    results = _Results(layout.total) if into is None else _Scattered(into, layout.at)
     with contextlib.nullcontext() if spread else LAPACK_LOCK:
         _start_chunks(pipeline, layout.kernels(point_fn, static, pipeline.devices, looped), layout, size, results.put)
         pipeline.settle()
+    if into is not None:
+        return into
     return jax.tree_util.tree_map(lambda a: a.reshape(layout.shape + a.shape[1:]), results.arrays)
 
 
