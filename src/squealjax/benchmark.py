@@ -325,8 +325,9 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 KERNELS_ALONE = {
     "stability": "quartic.hurwitz_class_refined (tier 1, tier 1b on most of its open points)",
     "eigenvalues": "pair_roots.eigenvalues",
-    "critical": "critical_hurwitz.constant_sign (bounds-checked) on every point + the scan kernels (critical_point_hurwitz_h3 "
-                "on its SIGN_CHANGES points, critical_point_hurwitz on SIGN_UNKNOWN; Omega in 1e-2..1e4, "
+    "critical": "critical_hurwitz.constant_sign (bounds-checked) on every point + the scan kernels "
+                "(critical_point_hurwitz_h3 on its SIGN_CHANGES points, critical_point_hurwitz on SIGN_UNKNOWN; "
+                "Omega in 1e-2..1e4, "
                 "default search: 128 values, rtol 1e-12) on the shares it leaves",
 }
 
