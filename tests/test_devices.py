@@ -442,7 +442,7 @@ def test_points_at_indices_are_gathered_chunk_by_chunk():
     at = np.concatenate([rng.permutation(1000)[:300], [7, 7, -1, -1000]])
     part = batching.evaluate(kernel, (2.0,), values, (40, 25), 64, at=at)
     np.testing.assert_array_equal(part, whole[at])
-    inputs = batching._Inputs([values["x"].reshape(-1)], 64, 64, at=at)
+    inputs = batching._Inputs([values["x"].reshape(-1)], 64, 64, at=at % 1000)  # as _Layout hands them over
     arrays, offsets, n, buf = inputs.fill(256)
     assert n == 48 and buf is not None and arrays[0].ctypes.data % batching.ALIGNMENT == 0 and offsets[0] == 0
     np.testing.assert_array_equal(arrays[0][:n], values["x"].reshape(-1)[at[256:]])

@@ -214,12 +214,16 @@ def _aligned_empty(shape: tuple[int, ...], dtype=np.float64) -> np.ndarray:
 def _take_padded(row: np.ndarray, v: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """``row`` holding ``v[idx]`` first and the last of them repeated after
     (valid parameters in the padding, so no NaN or out-of-range value is
-    traced); ``idx`` non-empty."""
+    traced); ``idx`` non-empty, every index in ``[0, len(v))`` (checked by
+    :class:`_Layout`, which also makes negative ones positive)."""
     n = idx.size
+    # mode="clip": the indices are known to be in range, and numpy's default
+    # check of each one doubles the gather (5 parameters of half of 2^20
+    # points, as the critical search's scan takes them: 19 -> 9.5 ms)
     if v.dtype == row.dtype:
-        np.take(v, idx, out=row[:n])
+        np.take(v, idx, out=row[:n], mode="clip")
     else:
-        row[:n] = np.take(v, idx)
+        row[:n] = np.take(v, idx, mode="clip")
     row[n:] = row[n - 1]
     return row
 
@@ -240,6 +244,7 @@ class _Inputs:
     is aliased too, so it is reused only after its chunk has finished."""
 
     def __init__(self, arrays: list[np.ndarray], size: int, width: int, at: np.ndarray | None = None):
+        # at: flat indices, each in [0, len(arrays[i])) (as _Layout checks and normalises them)
         self.arrays, self.size, self.width, self.free, self.at = arrays, size, width, [], at
         # the index of each array's first point on an ALIGNMENT boundary
         # (None: no window ever, e.g. a strided array, or points taken at `at`)
@@ -367,8 +372,11 @@ class _Layout:
             at = np.asarray(at, dtype=np.int64).reshape(-1)
             if at.size == 0:
                 raise ValueError("evaluate(at=...) needs at least one index")
-            if at.min() < -total or at.max() >= total:
+            lowest = at.min()
+            if lowest < -total or at.max() >= total:
                 raise IndexError(f"evaluate(at=...): an index is out of range for {total} points")
+            if lowest < 0:  # counted from the end, as numpy does: the gathers take them as positive
+                at = np.where(at < 0, at + total, at)
             total, shape = int(at.size), (int(at.size),)
         self.at = at
         self.total, self.shape = total, shape
