@@ -18,7 +18,7 @@ slow 2-core machine, within its noise, as the cache saves XLA's compiling
 but not JAX's tracing, and one worker crashed inside JAX's cache write.)
 
 Where the suite's time goes (measured on a 2-vCPU Xeon @ 2.00GHz, where
-the whole suite takes ~38 minutes): compiling. In tests/test_eigenvalues.py
+the whole suite takes 29-38 minutes): compiling. In tests/test_eigenvalues.py
 and tests/test_models.py, 99% of the time is JAX's compile events (XLA's
 backend compile 76%, tracing 18%, lowering 5%); the arithmetic is ~1%. The
 programs are nearly all distinct (with a persistent cache on, 4 of
