@@ -108,3 +108,45 @@ def test_hopf_input_errors():
         hopf("vonwagner", "Omega", 1e-2, 1e4, Omega=3.0)
     with pytest.raises(sj.ParameterError, match="lo must be less than hi"):
         hopf("vonwagner", "Omega", 10.0, 1.0)
+
+
+@pytest.mark.parametrize("size, max_changes, steps, log", [
+    (128, 4, 40, True),  # the record's shape: whole passes
+    (37, 4, 30, False),  # a scan that is not a whole number of passes (padded)
+    (9, 2, 0, False),  # no bisection step: the scan's own brackets
+    (5, 3, 12, True),  # a scan shorter than one bisection's batch
+])
+def test_scan_and_refine_finds_the_changes_of_a_known_indicator(size, max_changes, steps, log):
+    # unstable on (1.3, 2.9) and (5.1, 7.4) and beyond 9.7 (five changes,
+    # more than some cases keep): the refined values are these ends to the
+    # bracket the bisection leaves, the directions their signs, every change counted
+    import jax
+    import jax.numpy as jnp
+
+    from squealjax.kernels.onset import _scan_and_refine
+
+    ends = np.array([1.3, 2.9, 5.1, 7.4, 9.7])
+
+    def unstable(x):
+        return jnp.sum(x > jnp.asarray(ends)) % 2 == 1
+
+    scan = np.geomspace(0.5, 12.0, size) if log else np.linspace(0.5, 12.0, size)
+    flags, values, directions, changes = jax.jit(
+        lambda s: _scan_and_refine(unstable, s, log, steps, max_changes))(jnp.asarray(scan))
+    expect_flags = (np.sum(scan[:, None] > ends, axis=1) % 2) == 1
+    np.testing.assert_array_equal(flags, expect_flags)
+    flips = np.flatnonzero(expect_flags[1:] != expect_flags[:-1])
+    assert int(changes) == flips.size
+    kept = flips[:max_changes]
+    for j, i in enumerate(kept):
+        a, b = scan[i], scan[i + 1]
+        inside = ends[(ends > a) & (ends <= b)]
+        assert inside.size == 1  # the cases' scans put one change in each bracket that flips
+        true = inside[0]
+        width = (b / a) ** (2.0 ** -steps) if log else (b - a) * 2.0 ** -steps
+        # the unstable end of the final bracket: within one final width of the change, on its unstable side
+        assert directions[j] == (1 if expect_flags[i + 1] else -1)
+        if expect_flags[i + 1]:  # loses stability: the value is just above the change
+            assert true <= values[j] <= (true * width * (1 + 1e-12) if log else true + width * (1 + 1e-12))
+        else:  # regains: just below
+            assert (true / width / (1 + 1e-12) if log else true - width * (1 + 1e-12)) <= values[j] < true
