@@ -32,6 +32,19 @@ critical values by up to 5e-11 relative and so would not test the code
 users run. A test is cheaper when it reuses the shapes and parameter sets
 that other calls of the same test compile anyway.
 
+A whole run, timed by JAX's compile events per test (32 minutes; 3826 s of
+test time over the two workers): XLA's backend compile 2188 s (57%),
+tracing 525 s (14%), lowering 155 s (4%), the rest 957 s (25%, most of it
+subprocesses that compile afresh: test_devices, test_lapack_order,
+test_distributed, test_kill_resume, test_compilation_cache, ~520 s). Of
+the 1921 s that squealjax's 492 chunk programs took to compile, ~480 s were
+programs that differ from another only in which parameters vary, ~340 s
+only in the chunk length, and 194 s the same program compiled again by the
+same worker after a cache clear. The costliest programs: the Hopf record
+(~15 s each before it evaluated its indicator in one loop, ~8 s since), the
+fast eigenvalues and least-stable kernels (~8 s), the reference critical
+search (~5 s, 64 of them).
+
 Memory mappings. A test process compiles hundreds of XLA programs, each
 holding a few hundred memory mappings while JAX caches it; at Linux's
 limit (vm.max_map_count, 65530) XLA's compiler crashes the process (seen
