@@ -118,21 +118,24 @@ def test_critical_matches_the_core_search_on_random_vonwagner_points():
     np.testing.assert_array_equal(np.isnan(fast.value), np.isnan(ref.value))
 
 
-def _kernel(name, over, lo, hi, p, search=sj.Search()):
+def _kernel(name, over, lo, hi, p, search=sj.Search(), kernel=critical_hurwitz.critical_point_hurwitz):
     mdl = model(name)
     values, shape = mdl.resolve(p, exclude=(over,))
     scan = tuple(float(x) for x in search.scan(lo, hi))
     static = (mdl, over, scan, search.is_log(lo, hi), search.rtol)
-    return batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape, 1024)
+    return batching.evaluate(kernel, static, values, shape, 1024)
 
 
-def test_kernel_alone_vouches_for_nearly_every_vonwagner_point():
+@pytest.mark.parametrize("kernel", [critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3])
+def test_kernel_alone_vouches_for_nearly_every_vonwagner_point(kernel):
     # the fast path is what runs: the fallback is for rounding bands and
-    # ill-conditioned crossings, ~none of von Wagner's
+    # ill-conditioned crossings, ~none of von Wagner's (and, for the H3
+    # kernel, brackets around its estimate that fail their check: 6 of
+    # 121550 random crossings)
     rng = np.random.default_rng(5)
     p = R.random_params("vonwagner", rng, 1024, exclude=("Omega",))
-    value, status, changes, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p)
-    assert (fallback != 0).mean() < 0.01
+    value, status, changes, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p, kernel=kernel)
+    assert (fallback != 0).mean() < 0.01 and (status == sj.Status.CROSSING).sum() > 100
     ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     keep = fallback == critical_hurwitz.FALLBACK_NONE
     np.testing.assert_array_equal(status[keep], ref.status[keep])
@@ -141,9 +144,13 @@ def test_kernel_alone_vouches_for_nearly_every_vonwagner_point():
 
 
 def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
-    # With 3 ITP steps most crossings do not converge: the kernel flags them
-    # FALLBACK_STEPS (not for the reference search), and the API's second
-    # pass with LONG_ITP_STEPS gives what one pass of enough steps gives.
+    # With 3 ITP steps most crossings do not converge: the general scan
+    # kernel flags them FALLBACK_STEPS (not for the reference search). The
+    # H3 kernel, which the API runs on von Wagner's crossings, closes a
+    # bracket around an estimate instead of ITP's steps: with no Newton step
+    # the estimate is rough and most brackets fail their check, flagged the
+    # same. The API's second pass (LONG_ITP_STEPS of ITP, per-value scan)
+    # gives what one pass of enough steps gives.
     rng = np.random.default_rng(9)
     p = R.random_params("vonwagner", rng, 512, exclude=("Omega",))
     normal = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
@@ -156,13 +163,15 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
         return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
 
     monkeypatch.setattr(critical_hurwitz, "ITP_STEPS", 3)
-    batching.clear_caches()  # ITP_STEPS is read when the kernel is traced
+    monkeypatch.setattr(critical_hurwitz, "ESTIMATE_NEWTON_STEPS", 0)
+    batching.clear_caches()  # both are read when the kernels are traced
     try:
-        _, status, _, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p)
-        crossing = status == sj.Status.CROSSING
-        slow = int((fallback == critical_hurwitz.FALLBACK_STEPS).sum())
-        assert slow > 0.5 * crossing.sum()
-        assert not (fallback[~crossing] == critical_hurwitz.FALLBACK_STEPS).any()
+        for kernel in (critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3):
+            _, status, _, fallback = _kernel("vonwagner", "Omega", 1e-2, 1e4, p, kernel=kernel)
+            crossing = status == sj.Status.CROSSING
+            slow = int((fallback == critical_hurwitz.FALLBACK_STEPS).sum())
+            assert slow > 0.5 * crossing.sum(), kernel.__name__
+            assert not (fallback[~crossing] == critical_hurwitz.FALLBACK_STEPS).any()
         monkeypatch.setattr(batching, "evaluate", counting)
         two_pass = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     finally:
@@ -181,7 +190,10 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
                                                    + (still != critical_hurwitz.FALLBACK_NONE).sum())
     np.testing.assert_array_equal(two_pass.status, normal.status)
     np.testing.assert_array_equal(two_pass.changes, normal.changes)
-    np.testing.assert_allclose(two_pass.value, normal.value, rtol=1e-10)
+    # (ITP's answers against the normal pass's brackets closed around H3's
+    # estimate: each the unstable end of a bracket of width rtol = 1e-10, or
+    # a point in the rounding noise, up to ~2e-10 from the root)
+    np.testing.assert_allclose(two_pass.value, normal.value, rtol=5e-10)
     # and both against the independent LAPACK search (same bound as the one-pass tests)
     ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     np.testing.assert_array_equal(two_pass.status, ref.status)
@@ -276,8 +288,16 @@ def test_padding_and_chunking_give_identical_results():
     pieces = sj.Options(chunk_size=64).critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     for name in ("value", "status", "changes"):
         np.testing.assert_array_equal(getattr(whole, name), getattr(pieces, name))
+    # A scalar call is another program: one parameter varies and the others
+    # are fixed, and XLA computes what depends on fixed parameters alone once,
+    # in scalar code that rounds otherwise than the vector loop (as for
+    # every kernel: 35 of 40 points' eigenvalues differ in their last bits).
+    # The H3 scan's estimate of the crossing from H3's Laurent coefficients
+    # (small differences of large terms) then moves by up to ~4e-12
+    # relative, and with it the bracket around it: the same answer to well
+    # within rtol = 1e-10, not bit for bit.
     one = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **{k: v[17] for k, v in p.items()})
-    assert float(one.value) == whole.value[17]
+    np.testing.assert_allclose(float(one.value), whole.value[17], rtol=1e-10)
     q = R.random_params("vonwagner", rng, 300)
     np.testing.assert_array_equal(sj.Options(chunk_size=512).is_stable("vonwagner", **q),
                                   sj.Options(chunk_size=64).is_stable("vonwagner", **q))

@@ -497,7 +497,9 @@ def test_expanded_hurwitz_is_within_its_bound_of_the_exact_expansion():
 def test_constant_sign_agrees_with_the_scan_and_the_lapack_search():
     # where constant_sign decides, the scan kernel says the same (stable or
     # unstable at every value, no change); the API, which skips those points'
-    # scan, answers bit for bit as the scan alone, and as LAPACK's search
+    # scan and scans the rest on H3 alone, answers bit for bit as the H3
+    # scan kernel alone on every point (with the general scan's statuses and
+    # changes), and as LAPACK's search
     rng = np.random.default_rng(22)
     n = 1024
     p = R.random_params("vonwagner", rng, n, exclude=("Omega",))
@@ -517,11 +519,15 @@ def test_constant_sign_agrees_with_the_scan_and_the_lapack_search():
     assert (status[unstable] == sj.Status.UNSTABLE_AT_LO).all() and (changes[unstable] == 0).all()
     assert (fallback[stable | unstable] == critical_hurwitz.FALLBACK_NONE).all()
     fast = sj.critical_result(mdl, "Omega", 1e-2, 1e4, **p)
-    keep = fallback == critical_hurwitz.FALLBACK_NONE  # the rest: later passes answer
+    h3 = [np.asarray(x) for x in batching.evaluate(critical_hurwitz.critical_point_hurwitz_h3, static, values,
+                                                   shape, 512)]
+    # the rest: later passes answer
+    keep = (fallback == critical_hurwitz.FALLBACK_NONE) & (h3[3] == critical_hurwitz.FALLBACK_NONE)
     assert keep.mean() > 0.9
     np.testing.assert_array_equal(fast.status[keep], status[keep])
-    np.testing.assert_array_equal(fast.value[keep], value[keep])
     np.testing.assert_array_equal(fast.changes[keep], changes[keep])
+    np.testing.assert_array_equal(fast.value[keep], h3[0][keep])
+    np.testing.assert_allclose(fast.value[keep], value[keep], rtol=1e-9)  # ITP's, see the next test
     ref = sj.Options(method="eigenvalues").critical_result(mdl, "Omega", 1e-2, 1e4,
                                                            **{k: v[stable | unstable] for k, v in p.items()})
     np.testing.assert_array_equal(ref.status, fast.status[stable | unstable])
@@ -534,9 +540,14 @@ def test_constant_sign_agrees_with_the_scan_and_the_lapack_search():
 ])
 def test_h3_scan_answers_as_the_general_scan(name, over, lo, hi):
     # Where constant_sign says SIGN_CHANGES (c4, c3, c1, c0 keep their signs),
-    # the scan on H3 alone gives the general scan's answers bit for bit
-    # wherever both vouch for them (only their rounding bands differ, so a
-    # point may be flagged by one and not the other: rarely); on points it
+    # the scan on H3 alone gives the general scan's statuses and stability
+    # changes bit for bit wherever both vouch for them (only their rounding
+    # bands differ, so a point may be flagged by one and not the other:
+    # rarely), and its crossings to 1e-9 relative: both are the unstable end
+    # of a bracket narrower than rtol = 1e-10 around the same root, or a
+    # point where the value is rounding noise (up to ~2e-10 from the root
+    # where the growth rate crosses flatly), found by ITP in the one and by
+    # the bracket closed around H3's estimate in the other; on points it
     # does not certify (SIGN_UNKNOWN: half of Popp's), the H3 kernel flags
     # every point for the reference search instead of answering
     mdl = model(name)
@@ -578,8 +589,10 @@ def test_h3_scan_answers_as_the_general_scan(name, over, lo, hi):
     assert np.mean(general[3] != h3[3]) <= 0.01 and both.sum() >= min(20, changes.size)
     if name == "vonwagner":  # (Popp's SIGN_CHANGES points are all stable on the range)
         assert (general[1][both] == sj.Status.CROSSING).sum() >= 20
-    for g, h in zip(general[:3], h3[:3]):
+    for g, h in zip(general[1:3], h3[1:3]):
         np.testing.assert_array_equal(h[both], g[both])
+    np.testing.assert_allclose(h3[0][both], general[0][both], rtol=1e-9)
+    np.testing.assert_array_equal(np.isnan(h3[0][both]), np.isnan(general[0][both]))
     unknown = np.flatnonzero(code == critical_hurwitz.SIGN_UNKNOWN)
     if unknown.size:
         fallback = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_h3, static, values, shape,

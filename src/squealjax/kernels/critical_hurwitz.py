@@ -47,7 +47,12 @@ end for linear ones): with a light truncation (:data:`ITP_KAPPA1`) von
 Wagner's crossings take at most 6 steps (all but 0-3 of 32768 random points;
 many end at the noise stop below) instead of bisection's ~38;
 :data:`ITP_STEPS` run for every point, and the slower ones get a second
-pass with more.
+pass with more. The ``H3`` scan (:func:`critical_point_hurwitz_h3`, half of
+random von Wagner points) needs no steps: its point's ``H3`` is one Laurent
+polynomial, whose root (Newton, then one step to the value's per-value base
+tolerance) estimates the crossing to ~1e-11, so a bracket narrower than
+``rtol`` around it is checked by two values and is the answer
+(:func:`_closed_bracket`; where the check fails, the second pass).
 The value reported is the unstable end of a bracket of relative width at
 most ``rtol``, or the point where the value is within rounding noise of zero
 (:data:`NOISE_LEVEL`; H3 is a small difference of large terms, so its sign
@@ -412,7 +417,123 @@ def _hurwitz_classifier(model, over, params, scan):
         return [decide(g * size + t, bound) for t in range(count)]
 
     classify.group, classify.size = group, size
+    classify.h3 = hl.values
     return classify
+
+
+def _laurent_sum(h3, x):
+    """``(h3(x), x h3'(x))`` of the Laurent polynomial ``h3`` (``{k: h_k}``)."""
+    p = quartic_laurent.power_values(x, tuple(h3))
+    terms = [h3[k] * p[k] for k in h3]
+    slopes = [k * t for k, t in zip(h3, terms) if k != 0]
+    return sum(terms[1:], terms[0]), sum(slopes[1:], slopes[0]) if slopes else jnp.zeros_like(x)
+
+
+def _estimated_crossing(model, over, params, h3, a, b):
+    """Estimate of the crossing in the scan bracket ``[a, b]`` (``0 < a <
+    b``) from ``H3``'s Laurent polynomial ``h3`` at the point's one shift
+    ``s`` (signed: ``h3(a) > 0 > h3(b)``, as the scan found): its root by
+    regula falsi from the ends and :data:`ESTIMATE_NEWTON_STEPS` Newton
+    steps (kept in ``[a, b]``), then one Newton step on ``H3`` at the value's
+    own base tolerance (``_value``'s, from the model itself) with the
+    Laurent slope. The shift moves the root by up to ~6e-6 relative (median
+    5e-9; random von Wagner points over 1e-2..1e4); after the step the
+    estimate is within ~1e-11 of the refinement's root (median 7e-13 from
+    the ITP answer, whose own bracket is 1e-10 wide; measured on 121550
+    crossings). Only speed depends on it: the caller checks the bracket it
+    builds around the estimate with the value itself."""
+    ha, _ = _laurent_sum(h3, a)
+    hb, _ = _laurent_sum(h3, b)
+    x = jnp.clip((hb * a - ha * b) / jnp.where(hb != ha, hb - ha, 1.0), a, b)
+    for _ in range(ESTIMATE_NEWTON_STEPS):
+        h, g = _laurent_sum(h3, x)
+        x = jnp.clip(x - x * h / jnp.where(g != 0, g, 1.0), a, b)
+    _, g = _laurent_sum(h3, x)
+    _, coefficients, _, base, _ = _node(model, over, params, x)
+    c4, c3, c2, c1, c0 = quartic._positive_leading(quartic._taylor_shift(coefficients, base))
+    return x - x * (c3 * c2 * c1 - c4 * c1 * c1 - c3 * c3 * c0) / jnp.where(g != 0, g, 1.0)
+
+
+#: Newton steps on the Laurent ``H3`` after its regula falsi start in
+#: :func:`_estimated_crossing`: closed brackets that failed their check in
+#: 121550 random von Wagner crossings: 24085, 21, 9, 6 with 1, 2, 3, 4.
+ESTIMATE_NEWTON_STEPS = 4
+#: Half-width of the bracket closed around the estimated crossing, in units
+#: of the final half-width ``rtol`` asks for (so the bracket is that much
+#: narrower than ``rtol``).
+CLOSE_FRACTION = 0.9
+
+
+def _itp(model, over, params, a, b, half_width, crossing, steps):
+    """``(a, b, ordered, converged)``: ITP on the value (see the module
+    docstring) from the scan bracket ``[a, b]`` for ``steps`` steps to a
+    bracket of width ``2 * half_width``; ``ordered``: the value is ``<= 0``
+    at ``a`` and ``> 0`` at ``b``, each at its own base tolerance (else the
+    bracket is left as it is)."""
+    fa, _ = _value(model, over, params, a)
+    fb, _ = _value(model, over, params, b)
+    ordered = (fa <= 0) & (fb > 0)
+    steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
+    kappa1 = ITP_KAPPA1 / (b - a)
+
+    def itp_step(_, st):
+        # (a, b) and (fa, fb) travel as complex numbers: two carries that
+        # depend on the new value instead of four (XLA fuses the value into
+        # each dependent carry's update and computes it once per carry)
+        ab, fab, radius = st  # radius = half_width * 2 ** (n_max - k)
+        a, b, fa, fb = ab.real, ab.imag, fab.real, fab.imag
+        running = b - a > 2.0 * half_width
+        mid = 0.5 * (a + b)
+        r = radius - 0.5 * (b - a)
+        delta = kappa1 * (b - a) ** ITP_POWER
+        xf = (fb * a - fa * b) / jnp.where(running, fb - fa, 1.0)  # fa <= 0 < fb while running
+        sigma = jnp.sign(mid - xf)
+        xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
+        x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
+        x = jnp.clip(x, a, b)
+        fx, noise = _value(model, over, params, x)
+        # within rounding noise of the root (~1e-11 relative for von Wagner's
+        # model): no sign below this is meaningful, so the search ends at x
+        up = (fx > 0) | noise
+        new_ab = jax.lax.complex(jnp.where(up & ~noise, a, x), jnp.where(up, x, b))
+        new_fab = jax.lax.complex(jnp.where(up, fa, fx), jnp.where(up, fx, fb))
+        return (jnp.where(running, new_ab, ab), jnp.where(running, new_fab, fab),
+                jnp.where(running, 0.5 * radius, radius))
+
+    # A fixed number of steps (vmapped, a while_loop until the chunk's
+    # slowest point converges measured slower); converged points stay put;
+    # points not converged by then are flagged for the fallback. Points
+    # without a valid bracket start converged.
+    start_b = jnp.where(ordered & crossing, b, a)
+    init = (jax.lax.complex(a, start_b), jax.lax.complex(fa, fb), half_width * 2.0 ** (steps_half + ITP_SLACK))
+    ab, _, _ = jax.lax.fori_loop(0, steps, itp_step, init)
+    a, b = ab.real, ab.imag
+    return a, b, ordered, b - a <= 2.0 * half_width * (1.0 + 1e-12)
+
+
+def _closed_bracket(model, over, params, h3, a, b, half_width):
+    """``(lo, hi, ordered)``: the H3 scan's refinement. A bracket of width
+    ``2 * CLOSE_FRACTION * half_width`` (within ``rtol``) around
+    :func:`_estimated_crossing`'s estimate, checked by the value at both
+    ends, each at its own base tolerance: ``ordered`` where it is ``<= 0``
+    at ``lo`` and ``> 0`` at ``hi`` or within rounding noise of zero at
+    either (as an ITP step stops at a value in the noise) and the bracket
+    lies inside the scan bracket ``(a, b)``. Two evaluations of the value
+    instead of ITP's two ends and :data:`ITP_STEPS` steps (the H3 kernel on
+    random von Wagner points 272 -> 206 ns a point on 2 devices, measured);
+    6 of 121550 crossings fail the check and take the second pass.
+
+    Outside ``(a, b)`` is a crossing that the value at its own base
+    tolerance puts in another scan bracket than the scan's one shift did
+    (the shift moves crossings by up to ~6e-6 relative, see
+    :func:`_laurent_shifted`), which ITP saw as its bracket's ends' signs:
+    those points take the second pass too, whose scan is per value."""
+    x = _estimated_crossing(model, over, params, h3, a, b)
+    lo, hi = x - CLOSE_FRACTION * half_width, x + CLOSE_FRACTION * half_width
+    flo, noise_lo = _value(model, over, params, lo)
+    fhi, noise_hi = _value(model, over, params, hi)
+    ordered = ((flo <= 0) | noise_lo) & ((fhi > 0) | noise_hi) & (lo > a) & (hi < b)
+    return lo, hi, ordered
 
 
 def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None, hurwitz_scan=False,
@@ -430,12 +551,15 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         rtol: relative width of the final bracket.
         params: the point's other parameters, scalars.
         steps: ITP steps (None: :data:`ITP_STEPS`); a point not converged
-            after them is flagged.
+            after them is flagged. Unused by the ``H3`` scan, which closes a
+            bracket around an estimate instead (:func:`_closed_bracket`).
         hurwitz_scan: scan with ``H3`` alone (:func:`_hurwitz_classifier`),
             for points where :func:`constant_sign` gives
             :data:`SIGN_CHANGES`; elsewhere every scan value is in its band,
-            so the point is flagged for the reference search. Ignored where
-            the model is not Laurent in ``over``.
+            so the point is flagged for the reference search. The crossing
+            is then refined from ``H3``'s Laurent polynomial
+            (:func:`_closed_bracket`), not by ITP. Ignored where the model
+            is not Laurent in ``over``.
         general_scan: classify each scan value from the model itself at its
             own base tolerance, with the test's first-order rounding bound
             (as the refinement evaluates it), not from the Laurent
@@ -532,45 +656,13 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     j = jnp.clip(first, 1, size - 1)
     a, b = scan[j - 1], scan[j]
     half_width = 0.5 * rtol * (a if log_spacing else jnp.abs(b))
-    fa, _ = _value(model, over, params, a)
-    fb, _ = _value(model, over, params, b)
-    ordered = (fa <= 0) & (fb > 0)
-    steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
-    kappa1 = ITP_KAPPA1 / (b - a)
-
-    def itp_step(_, st):
-        # (a, b) and (fa, fb) travel as complex numbers: two carries that
-        # depend on the new value instead of four (XLA fuses the value into
-        # each dependent carry's update and computes it once per carry)
-        ab, fab, radius = st  # radius = half_width * 2 ** (n_max - k)
-        a, b, fa, fb = ab.real, ab.imag, fab.real, fab.imag
-        running = b - a > 2.0 * half_width
-        mid = 0.5 * (a + b)
-        r = radius - 0.5 * (b - a)
-        delta = kappa1 * (b - a) ** ITP_POWER
-        xf = (fb * a - fa * b) / jnp.where(running, fb - fa, 1.0)  # fa <= 0 < fb while running
-        sigma = jnp.sign(mid - xf)
-        xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
-        x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
-        x = jnp.clip(x, a, b)
-        fx, noise = _value(model, over, params, x)
-        # within rounding noise of the root (~1e-11 relative for von Wagner's
-        # model): no sign below this is meaningful, so the search ends at x
-        up = (fx > 0) | noise
-        new_ab = jax.lax.complex(jnp.where(up & ~noise, a, x), jnp.where(up, x, b))
-        new_fab = jax.lax.complex(jnp.where(up, fa, fx), jnp.where(up, fx, fb))
-        return (jnp.where(running, new_ab, ab), jnp.where(running, new_fab, fab),
-                jnp.where(running, 0.5 * radius, radius))
-
-    # A fixed number of steps (vmapped, a while_loop until the chunk's
-    # slowest point converges measured slower); converged points stay put;
-    # points not converged by then are flagged for the fallback. Points
-    # without a valid bracket start converged.
-    start_b = jnp.where(ordered & crossing, b, a)
-    init = (jax.lax.complex(a, start_b), jax.lax.complex(fa, fb), half_width * 2.0 ** (steps_half + ITP_SLACK))
-    ab, _, _ = jax.lax.fori_loop(0, ITP_STEPS if steps is None else steps, itp_step, init)
-    a, b = ab.real, ab.imag
-    converged = b - a <= 2.0 * half_width * (1.0 + 1e-12)
+    h3 = getattr(classify, "h3", None)
+    if h3 is not None:
+        a, b, ordered = _closed_bracket(model, over, params, h3, a, b, half_width)
+        converged = True
+    else:
+        a, b, ordered, converged = _itp(model, over, params, a, b, half_width, crossing,
+                                        ITP_STEPS if steps is None else steps)
     kappa = _kappa_hat(model, over, params, b)
     value = jnp.where(crossing, b, jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
     vouched = ~band & (~crossing | (ordered & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
@@ -602,10 +694,15 @@ def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
 def critical_point_hurwitz_h3(model, over, scan, log_spacing, rtol, params):
     """:func:`critical_point_hurwitz` with the ``H3``-only scan
     (``hurwitz_scan=True``), for the points :func:`constant_sign` gives
-    :data:`SIGN_CHANGES`: the same answers (bit for bit on 2^18 random von
-    Wagner points; only the bands of the two scans differ, see
-    :func:`_hurwitz_classifier`) at ~0.78 of the cost (485 against 623 ns a
-    point on one core, measured)."""
+    :data:`SIGN_CHANGES`: the same statuses and stability changes as the
+    general scan (bit for bit on 2^18 random von Wagner points; only the
+    bands of the two scans differ, see :func:`_hurwitz_classifier`) at
+    ~0.78 of its cost (485 against 623 ns a point on one core, measured,
+    with ITP as the refinement), and the same crossings up to the final
+    bracket (within 2.6e-10 relative on 121525 random von Wagner crossings),
+    as the refinement closes a bracket around an estimate from ``H3``
+    (:func:`_closed_bracket`: 272 -> 206 ns a point on 2 devices) instead
+    of ITP's steps."""
     return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, hurwitz_scan=True)
 
 
