@@ -175,6 +175,9 @@ def _compare_twins(vw, twin):
     a = sj.critical_result(vw.name, "Omega", 1e-2, 1e4, **crit)
     b = sj.critical_result(twin.name, "Omega", 1e-2, 1e4, **crit)
     np.testing.assert_array_equal(a.status, b.status)
-    # 1e-11: the same search; a multiply-add XLA contracts differently without
-    # the zero terms moves a coefficient by an ulp, and an ITP step with it
-    np.testing.assert_allclose(a.value, b.value, rtol=1e-11)
+    # 1e-10, the search's rtol: the same search, but a multiply-add XLA
+    # contracts differently without the zero terms moves a coefficient by an
+    # ulp, and the H3 scan's estimate of the crossing with it (H3's Laurent
+    # coefficients are small differences of large terms: up to 3.5e-11
+    # measured), so the bracket closed around it moves too
+    np.testing.assert_allclose(a.value, b.value, rtol=1e-10)
