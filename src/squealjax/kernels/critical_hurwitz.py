@@ -659,7 +659,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     h3 = getattr(classify, "h3", None)
     if h3 is not None:
         a, b, ordered = _closed_bracket(model, over, params, h3, a, b, half_width)
-        converged = True
+        converged = jnp.array(True)  # a JAX bool: ~converged must be False, not Python's ~True == -2
     else:
         a, b, ordered, converged = _itp(model, over, params, a, b, half_width, crossing,
                                         ITP_STEPS if steps is None else steps)
