@@ -78,7 +78,7 @@ def test_results_are_identical_on_one_and_two_devices(tmp_path):
     assert int(one["count"]) == 1 and int(two["count"]) == 2
     assert all(d == {0} for d in one["devices"].values())
     # chunks of every LAPACK-free kernel dealt out to both devices in turn ...
-    for name in ("critical_point_hurwitz_h3", "eigenvalues_checked", "hurwitz_class_refined"):
+    for name in ("critical_point_hurwitz_h3", "fast_eigenvalues_checked", "hurwitz_class_refined"):
         assert two["devices"][name] == {0, 1}, name
     # ... and the LAPACK reference kernel kept on one
     assert two["devices"]["eigenvalue_indicator"] == {0}
@@ -309,7 +309,8 @@ def test_spread_kernels_call_no_lapack(name):
     assert "eig" in _kernel_primitives(pointwise.eigenvalues, (mdl,), mdl)
     for fn in (quartic.hurwitz_class, quartic.hurwitz_class_checked, quartic.hurwitz_class_1b,
                quartic.hurwitz_class_refined, pair_roots.eigenvalues,
-               pair_roots.least_stable):
+               pair_roots.least_stable, pair_roots.fast_eigenvalues, pair_roots.general_eigenvalues,
+               pair_roots.fast_least_stable, pair_roots.general_least_stable):
         assert not LAPACK_PRIMITIVES & _kernel_primitives(fn, (mdl,), mdl), fn.__name__
     over = next(p for p in ("Omega", "mu", "alpha") if p in mdl.parameter_names)
     scan = tuple(float(x) for x in sj.Options().search.scan(1e-2, 1e4))
@@ -394,19 +395,36 @@ def test_windows_and_copies_give_the_same_results():
 def test_looped_chunks_compute_what_plain_ones_do(name):
     # evaluate(looped=True) compiles a chunk as the body of a one-pass loop
     # (faster code for the cheap kernels): the same values up to rounding,
-    # the same classification codes, and what the public API returns (von
-    # Wagner's points all take the closed form, Hoffmann's coalescing ones
-    # also the general factorisation inside the loop's body)
+    # the same classification codes, and what the public API returns: its
+    # looped first pass where that is trusted (every von Wagner point), its
+    # second pass (never looped) on the rest (Hoffmann's points at their
+    # closed-form mu_crit, every other one: coalesced, defective pairs)
     from squealjax.kernels import batching, pair_roots, quartic
 
     mdl = sj.model(name)
-    values, shape = mdl.resolve(R.random_params(name, np.random.default_rng(11), 700))
-    lam = {lp: batching.evaluate(pair_roots.eigenvalues, (mdl,), values, shape, 256, looped=lp) for lp in (False, True)}
+    params = R.random_params(name, np.random.default_rng(11), 700)
+    if name == "hoffmann":
+        stiffness, mu_crit = R.random_hoffmann(np.random.default_rng(11), 700)
+        params = {**stiffness, "mu": np.where(np.arange(700) % 2 == 0, mu_crit, params["mu"])}
+    values, shape = mdl.resolve(params)
+    first = {lp: batching.evaluate(pair_roots.fast_eigenvalues, (mdl,), values, shape, 256, looped=lp)
+             for lp in (False, True)}
+    lam = {lp: first[lp][0] for lp in first}
+    trusted = first[True][1]
+    np.testing.assert_array_equal(first[False][1], trusted)
     scale = np.abs(lam[False]).max(axis=-1, keepdims=True)
     # different contraction of multiply-adds: a few ulp of the largest root at most
-    assert np.max(np.abs(lam[True] - lam[False]) / scale) < 1e-14
-    np.testing.assert_array_equal(lam[True], sj.Options(chunk_size=256).eigenvalues(name, **{
-        k: v for k, v in values.items() if v.ndim}))
+    assert np.max(np.abs(lam[True] - lam[False])[trusted] / scale[trusted]) < 1e-14
+    api = sj.Options(chunk_size=256).eigenvalues(name, **{k: v for k, v in values.items() if v.ndim})
+    np.testing.assert_array_equal(api[trusted], lam[True][trusted])
+    declined = np.flatnonzero(~trusted)
+    assert (declined.size > 0) == (name == "hoffmann"), declined.size
+    if declined.size:
+        np.testing.assert_array_equal(api[declined], batching.evaluate(
+            pair_roots.general_eigenvalues, (mdl,), values, shape, 256, at=declined))
+        # and the one-program kernel (both paths in one loop body) agrees to rounding
+        whole = batching.evaluate(pair_roots.eigenvalues, (mdl,), values, shape, 256, looped=True)
+        assert np.max(np.abs(whole - api) / scale) < 1e-14
     codes = {lp: batching.evaluate(quartic.hurwitz_class_checked, (mdl,), values, shape, 256, looped=lp)
              for lp in (False, True)}
     np.testing.assert_array_equal(codes[True], codes[False])

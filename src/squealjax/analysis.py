@@ -51,8 +51,14 @@ INDICATORS = {
 #: kernel's loop (:func:`_bounds_checked`), where it costs a few comparisons a
 #: point instead of ~5 ms of the calling thread per 2^20 points (1 << 16: ~0.3 ms).
 PYTHON_CHECK_MAX_SIZE = 1 << 16
-#: Per-point eigenvalue kernels of the fast path, by number of DOF (method "auto").
-FAST_EIGENVALUES = {2: (pair_roots.eigenvalues, pair_roots.least_stable)}
+#: Per-point eigenvalue kernels of the fast path, by number of DOF (method
+#: "auto"): for the eigenvalues and for the least-stable eigenvalue, a first
+#: pass everywhere that also says where it is trusted, and the general path
+#: for the points where it is not (see :meth:`Options._eigen_outputs`).
+FAST_EIGENVALUES = {
+    2: ((pair_roots.fast_eigenvalues, pair_roots.general_eigenvalues),
+        (pair_roots.fast_least_stable, pair_roots.general_least_stable)),
+}
 
 
 @functools.lru_cache(maxsize=None)
@@ -178,8 +184,9 @@ class Options:
     def _eigen_kernels(self, model: Model):
         """(eigenvalues, least_stable) per-point kernels: closed-form roots
         (:mod:`squealjax.kernels.pair_roots`, with the general quartic
-        factorisation where it declines) for two-DOF models unless
-        ``method="eigenvalues"`` (LAPACK)."""
+        factorisation where it declines: each a ``(first pass, second
+        pass)`` pair, see :data:`FAST_EIGENVALUES`) for two-DOF models
+        unless ``method="eigenvalues"`` (LAPACK: one kernel each)."""
         if self._fast_eigenvalues(model):
             return FAST_EIGENVALUES[model.ndof]
         return pointwise.eigenvalues, pointwise.least_stable
@@ -205,20 +212,33 @@ class Options:
 
     def _eigen_outputs(self, mdl: Model, which: int, params: dict):
         """Outputs of :meth:`_eigen_kernels`'s kernel ``which`` (0: eigenvalues,
-        1: least stable) at ``params``. The fast kernels check the bounds of
-        large arrays in their own loop (:func:`_bounds_checked`; see
-        :data:`PYTHON_CHECK_MAX_SIZE`), run on every
-        device, and are always looped (``batching.evaluate``'s ``looped``)."""
+        1: least stable) at ``params``. The fast path's first pass checks the
+        bounds of large arrays in its own loop (:func:`_bounds_checked`; see
+        :data:`PYTHON_CHECK_MAX_SIZE`), runs on every device and is always
+        looped (``batching.evaluate``'s ``looped``); its second pass, never
+        looped, runs only on the points the first declined (none of random
+        von Wagner points), so a call without any compiles only the first."""
         fast = self._fast_eigenvalues(mdl)
         values, shape = mdl.resolve(params, check_max_size=PYTHON_CHECK_MAX_SIZE if fast else None)
         kernel = self._eigen_kernels(mdl)[which]
         with float64():
             if not fast:
                 return batching.evaluate(kernel, (mdl,), values, shape, self.chunk_size)
-            out, ok = batching.evaluate(_bounds_checked(kernel), (mdl,), values, shape, self.chunk_size,
-                                        spread=True, looped=True, size_growth=batching.CHEAP_SIZE_GROWTH)
-        if not ok.all():
-            _raise_out_of_bounds(mdl, values)
+            first, second = kernel
+            (out, trusted), ok = batching.evaluate(_bounds_checked(first), (mdl,), values, shape, self.chunk_size,
+                                                   spread=True, looped=True, size_growth=batching.CHEAP_SIZE_GROWTH)
+            if not ok.all():
+                _raise_out_of_bounds(mdl, values)
+            declined = np.flatnonzero(~trusted.reshape(-1))
+            if declined.size:
+                # evaluate's outputs are fresh C-contiguous arrays: the flat views write into them
+                def flat(x):
+                    return x.reshape((-1,) + x.shape[len(shape):])
+
+                into = tuple(map(flat, out)) if isinstance(out, tuple) else flat(out)
+                batching.evaluate(second, (mdl,), values, shape, self.chunk_size, at=declined, spread=True,
+                                  min_chunk=batching.FALLBACK_MIN_CHUNK, size_growth=batching.CHEAP_SIZE_GROWTH,
+                                  into=into)
         return out
 
     def is_stable(self, model: str | Model, /, **params) -> np.ndarray:

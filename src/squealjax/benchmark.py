@@ -324,7 +324,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 #: The per-point kernels behind each public call, as :func:`kernel_alone` runs them.
 KERNELS_ALONE = {
     "stability": "quartic.hurwitz_class_refined (tier 1, tier 1b on most of its open points)",
-    "eigenvalues": "pair_roots.eigenvalues",
+    "eigenvalues": "pair_roots.fast_eigenvalues (the API's first pass; random von Wagner points need no second)",
     "critical": "critical_hurwitz.constant_sign (bounds-checked) on every point + the scan kernels "
                 "(critical_point_hurwitz_h3 on its SIGN_CHANGES points, critical_point_hurwitz on SIGN_UNKNOWN; "
                 "Omega in 1e-2..1e4, "
@@ -383,7 +383,7 @@ def kernel_alone(kind: str, points: dict[str, np.ndarray], reps: int) -> dict:
                 "points_per_s": 1.0 / per_point, "constant_sign_points_per_s": sign["points_per_s"],
                 "scanned_share": float(np.mean(np.isin(codes, list(critical_hurwitz.SCAN_KERNELS))))}
     else:
-        point_fn = quartic.hurwitz_class_refined if kind == "stability" else pair_roots.eigenvalues
+        point_fn = quartic.hurwitz_class_refined if kind == "stability" else pair_roots.fast_eigenvalues
         static, looped = (mdl,), True
         values, _ = mdl.resolve(points)
         chunk = batching.CLASSIFICATION_CHUNK_SIZE if kind == "stability" else batching.DEFAULT_CHUNK_SIZE

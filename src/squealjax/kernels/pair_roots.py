@@ -49,7 +49,10 @@ from jax.custom_batching import custom_vmap
 from squealjax.kernels import quartic, state
 from squealjax.kernels.quartic import _cabs2, _div, _one, _stage
 
-__all__ = ["FALLBACK_BUFFER", "NEWTON_STEPS_CUBIC", "eigenvalues", "eigenvalues_matrices", "least_stable", "pair_roots"]
+__all__ = [
+    "FALLBACK_BUFFER", "NEWTON_STEPS_CUBIC", "eigenvalues", "eigenvalues_matrices", "fast_eigenvalues",
+    "fast_least_stable", "general_eigenvalues", "general_least_stable", "least_stable", "pair_roots",
+]
 
 #: Newton steps for the resolvent's smallest root from a lower bound, where
 #: it converges monotonically (see :func:`_resolvent_root`); one more step on
@@ -200,3 +203,40 @@ def eigenvalues(model, params):
 def least_stable(model, params):
     """Per-point kernel: ``(growth_rate, frequency, damping_ratio)`` from :func:`eigenvalues`."""
     return state.least_stable(eigenvalues(model, params))
+
+
+# The public API's two passes. One program that holds both paths spends two
+# thirds of its compile time on the general one (measured, 40 points of von
+# Wagner's: 2.45 s, of which quartic_roots with the refinement alone takes
+# 1.57 s and pair_roots 0.50 s), which random points of the built-in models
+# need at most for ~1% of Popp's with preload and none of the others'. So
+# the API runs the fast path alone everywhere and the general path, in a
+# program of its own, only on the points it declines: a call that needs no
+# fallback never compiles it.
+def fast_eigenvalues(model, params):
+    """Per-point kernel, the API's first pass: :func:`pair_roots`'s four
+    eigenvalues (complex128 ``(4,)``, sorted like :func:`eigenvalues`) and
+    the bool ``ok`` where they are trusted; where it is False the values are
+    meaningless and :func:`general_eigenvalues` gives the point's."""
+    z, w, ok = pair_roots(*model.build(params))
+    return _sorted(z, w), ok
+
+
+def general_eigenvalues(model, params):
+    """Per-point kernel, the API's second pass: the four eigenvalues by
+    :func:`squealjax.kernels.quartic.quartic_roots` with the refinement
+    (what :func:`eigenvalues` takes where :func:`pair_roots` declines)."""
+    return _general(*model.build(params))
+
+
+def fast_least_stable(model, params):
+    """:func:`fast_eigenvalues`' least-stable eigenvalue
+    (:func:`squealjax.kernels.state.least_stable`) and ``ok``."""
+    lam, ok = fast_eigenvalues(model, params)
+    return state.least_stable(lam), ok
+
+
+def general_least_stable(model, params):
+    """:func:`general_eigenvalues`' least-stable eigenvalue."""
+    return state.least_stable(general_eigenvalues(model, params))
+
