@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 import references as R
-from compile_count import counting_compiles
 import squealjax as sj
 from squealjax.kernels import pair_roots as PR
 from squealjax.kernels import quartic as Q
@@ -172,14 +171,14 @@ def test_api_uses_it_for_two_dof_and_handles_empty_input():
     assert res.value.shape == res.status.shape == res.changes.shape == (0,)
 
 
-def test_api_runs_the_general_path_only_on_declined_points_and_compiles_it_only_then():
+def test_api_runs_the_general_path_only_on_declined_points(monkeypatch):
     """The API's two passes (analysis.Options._eigen_outputs): the fast pass
     everywhere, the general factorisation in a program of its own on the
     points it declines. Hoffmann's model at its closed-form mu_crit (every
     other point: coalesced, defective pairs) declines; the answers match
     LAPACK where the roots are simple and to the double root's sqrt(eps)
-    where they coalesce, and a call that declines nothing compiles no
-    second program."""
+    where they coalesce, and a call that declines nothing never runs (so
+    never compiles) the second kernel."""
     from squealjax.kernels import batching
 
     stiffness, mu_crit = R.random_hoffmann(np.random.default_rng(77), 300)
@@ -187,9 +186,17 @@ def test_api_runs_the_general_path_only_on_declined_points_and_compiles_it_only_
     values, shape = sj.model("hoffmann").resolve(p)
     _, trusted = batching.evaluate(PR.fast_eigenvalues, (sj.model("hoffmann"),), values, shape, 256, looped=True)
     assert not trusted[::2].any() and trusted[1::2].all()  # the coalesced points, and only those, decline
-    with counting_compiles() as compiles:
-        lam = sj.eigenvalues("hoffmann", **{k: v.reshape(20, 15) for k, v in p.items()})
-    assert len(compiles) == 2  # the first pass and the second
+    calls = []
+    evaluate = batching.evaluate
+
+    def recording(point_fn, *args, **kwargs):
+        at = kwargs.get("at")
+        calls.append((point_fn.__name__, None if at is None else len(at)))
+        return evaluate(point_fn, *args, **kwargs)
+
+    monkeypatch.setattr(batching, "evaluate", recording)
+    lam = sj.eigenvalues("hoffmann", **{k: v.reshape(20, 15) for k, v in p.items()})
+    assert calls == [("fast_eigenvalues_checked", None), ("general_eigenvalues", 150)]
     assert lam.shape == (20, 15, 4)
     lam = lam.reshape(300, 4)
     ref = np.stack([R.eigvals_scipy(R.state_matrix(*R.matrices("hoffmann", {k: v[i] for k, v in p.items()})))
@@ -198,12 +205,14 @@ def test_api_runs_the_general_path_only_on_declined_points_and_compiles_it_only_
     dist = np.array([R.match_distance(lam[i], ref[i]) for i in range(300)]) / scale
     assert dist[1::2].max() <= 1e-12  # simple roots, the first pass's
     assert dist[::2].max() <= 1e-6  # a double root: ~sqrt(eps) for any method
+    calls.clear()
     ls = sj.least_stable("hoffmann", **p)
+    assert calls == [("fast_least_stable_checked", None), ("general_least_stable", 150)]
     # another program (the least-stable kernels), fused otherwise: an ulp or two of |lambda|
     assert np.all(np.abs(ls.growth_rate - lam.real.max(-1)) <= 4 * R.EPS * scale)
-    with counting_compiles() as compiles:
-        sj.eigenvalues("hoffmann", **{k: v[1::2] for k, v in p.items()})  # none declines: no second program
-    assert len(compiles) == 1
+    calls.clear()
+    sj.eigenvalues("hoffmann", **{k: v[1::2] for k, v in p.items()})  # none declines: no second kernel
+    assert calls == [("fast_eigenvalues_checked", None)]
 
 
 def _with_roots(rng, p, q):
