@@ -37,7 +37,16 @@ entries are to stage (a division each). Measured on one core, in cache:
 against 345 for ``quartic_roots`` with the refinement. Under ``vmap`` a
 custom batching rule runs the fast path over the batch and the general one
 only on the points it leaves, like the tiered indicator
-(:func:`squealjax.kernels.quartic._for_flagged`).
+(:func:`squealjax.kernels.quartic._for_flagged`): one program, for callers
+that compose :func:`eigenvalues` into kernels of their own.
+
+Two programs. The public API (``squealjax.eigenvalues``, ``least_stable``)
+runs :func:`fast_eigenvalues` everywhere and :func:`general_eigenvalues`,
+a program of its own, only on the points the first declines, so a call
+that declines none (every random point of von Wagner's model) never
+compiles the general path: that was two thirds of the one program's
+compile time (40 von Wagner points: 3.7 s against 1.0 s for the fast pass
+alone, measured on a 2-vCPU AMD EPYC).
 """
 
 from __future__ import annotations
@@ -205,14 +214,11 @@ def least_stable(model, params):
     return state.least_stable(eigenvalues(model, params))
 
 
-# The public API's two passes. One program that holds both paths spends two
-# thirds of its compile time on the general one (measured, 40 points of von
-# Wagner's: 2.45 s, of which quartic_roots with the refinement alone takes
-# 1.57 s and pair_roots 0.50 s), which random points of the built-in models
-# need at most for ~1% of Popp's with preload and none of the others'. So
-# the API runs the fast path alone everywhere and the general path, in a
-# program of its own, only on the points it declines: a call that needs no
-# fallback never compiles it.
+# The public API's two passes (see the module docstring). Of one program's
+# backend compile (40 points of von Wagner's: 2.45 s), quartic_roots with
+# the refinement alone takes 1.57 s and pair_roots 0.50 s; random points of
+# the built-in models need the general path for ~1% of Popp's with preload
+# at most, and for none of the others'.
 def fast_eigenvalues(model, params):
     """Per-point kernel, the API's first pass: :func:`pair_roots`'s four
     eigenvalues (complex128 ``(4,)``, sorted like :func:`eigenvalues`) and
