@@ -42,8 +42,18 @@ programs that differ from another only in which parameters vary, ~340 s
 only in the chunk length, and 194 s the same program compiled again by the
 same worker after a cache clear. The costliest programs: the Hopf record
 (~15 s each before it evaluated its indicator in one loop, ~8 s since), the
-fast eigenvalues and least-stable kernels (~8 s), the reference critical
-search (~5 s, 64 of them).
+fast eigenvalues and least-stable kernels (~8 s, two thirds of it their
+general fallback; since session 24 the API compiles that as a program of
+its own, only for calls with points that need it: 3.7 s -> 1.0 s for a
+40-point call in a process of its own), the reference critical search (~5 s, 64 of them; with
+method "auto" it runs the tiered indicator, ~3-4 s a program alone against
+~1-1.5 s for LAPACK's, and hands 26-90% of 200 random points of Shin's,
+Popp's and Hoffmann's models to it, where it runs ~20x faster than LAPACK's).
+
+Session 24, a 2-vCPU AMD EPYC, the same afternoon: 998 s for the whole suite
+before the eigenvalue change, 875 s after (1968 -> 1698 s of test time);
+the morning's run of the code before read 1332 s, so the machine's noise
+is as large as the change.
 
 Memory mappings. A test process compiles hundreds of XLA programs, each
 holding a few hundred memory mappings while JAX caches it; at Linux's
