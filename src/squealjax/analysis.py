@@ -231,9 +231,12 @@ class Options:
                 _raise_out_of_bounds(mdl, values)
             declined = np.flatnonzero(~trusted.reshape(-1))
             if declined.size:
-                # evaluate's outputs are fresh C-contiguous arrays: the flat views write into them
+                # evaluate's outputs are fresh arrays of this call: flat views of them take the second pass
                 def flat(x):
-                    return x.reshape((-1,) + x.shape[len(shape):])
+                    view = x.reshape((-1,) + x.shape[len(shape):])
+                    if not np.shares_memory(view, x):  # a copy would take the writes and drop them
+                        raise AssertionError("the first pass's outputs are not contiguous")
+                    return view
 
                 into = tuple(map(flat, out)) if isinstance(out, tuple) else flat(out)
                 batching.evaluate(second, (mdl,), values, shape, self.chunk_size, at=declined, spread=True,
