@@ -78,6 +78,16 @@ def _bounds_checked(point_fn):
     return checked
 
 
+def _flat_view(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``x`` (points of ``shape``, then a per-point shape) as a view over the
+    flat points, for ``batching.evaluate(..., into=...)`` to write into; an
+    AssertionError where reshaping would copy (the writes would be lost)."""
+    view = x.reshape((-1,) + x.shape[len(shape):])
+    if not np.shares_memory(view, x):
+        raise AssertionError("a first pass's outputs are not contiguous")
+    return view
+
+
 def _raise_out_of_bounds(model: Model, values: dict[str, np.ndarray]):
     """Raise :meth:`Model.check_value`'s ParameterError (with the bad value
     in the message) for values an in-kernel bounds check flagged."""
@@ -231,14 +241,7 @@ class Options:
                 _raise_out_of_bounds(mdl, values)
             declined = np.flatnonzero(~trusted.reshape(-1))
             if declined.size:
-                # evaluate's outputs are fresh arrays of this call: flat views of them take the second pass
-                def flat(x):
-                    view = x.reshape((-1,) + x.shape[len(shape):])
-                    if not np.shares_memory(view, x):  # a copy would take the writes and drop them
-                        raise AssertionError("the first pass's outputs are not contiguous")
-                    return view
-
-                into = tuple(map(flat, out)) if isinstance(out, tuple) else flat(out)
+                into = tuple(_flat_view(x, shape) for x in out) if isinstance(out, tuple) else _flat_view(out, shape)
                 batching.evaluate(second, (mdl,), values, shape, self.chunk_size, at=declined, spread=True,
                                   min_chunk=batching.FALLBACK_MIN_CHUNK, size_growth=batching.CHEAP_SIZE_GROWTH,
                                   into=into)
