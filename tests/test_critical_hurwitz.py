@@ -19,6 +19,7 @@ random points); 1e-9 is the issue's bound and leaves a 30x margin.
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -44,7 +45,6 @@ def test_entries_equal_the_stacked_matrices(name):
     rng = np.random.default_rng(1)
     p = R.random_params(name, rng, 16)
     values, _ = mdl.resolve(p)
-    import jax.numpy as jnp
 
     full = {k: jnp.asarray(v) for k, v in values.items()}
     built = mdl.build(full)
@@ -67,7 +67,6 @@ def test_entries_of_a_builder_that_needs_stacked_matrices():
                     sj.Parameter("k", "N/m", 100.0, "stiffness", 0.0)),
         matrices=build,
     )
-    import jax.numpy as jnp
 
     E = mdl.entries({"m": jnp.float64(2.0), "k": jnp.float64(10.0)})
     assert [float(x) for x in E[2]] == [14.0, 0.0, 0.0, 14.0]
@@ -253,6 +252,50 @@ def test_a_crossing_next_to_a_scan_value_is_decided_by_the_second_pass(monkeypat
     np.testing.assert_array_equal(fast.changes, ref.changes)
     np.testing.assert_allclose(fast.value, ref.value, rtol=1e-9)
     np.testing.assert_allclose(fast.value, x_j * (1 - deltas), rtol=1e-9)
+
+
+def test_a_bracket_closed_outside_its_scan_bracket_fails_the_check():
+    # The H3 kernel closes a bracket around its estimate of the crossing
+    # (_closed_bracket) and trusts it only if the value is ordered at both
+    # ends *and* the bracket lies inside the scan bracket (a, b) the scan
+    # found. The inside condition guards the first crossing: where the
+    # value at its own base tolerance puts the crossing in another scan
+    # bracket than the scan's one shift did, an earlier sign change may sit
+    # in between. Here the scan bracket is moved off a known crossing x*
+    # (LAPACK's search) by 1e-7 relative on either side: the estimate's last
+    # Newton step still lands on x*, the value is ordered at both ends, and
+    # only the inside condition flags the point for the second pass.
+    fixed = dict(mu=0.6, N0=3000.0, d=2.0)
+    search = sj.Search()
+    scan = tuple(float(x) for x in search.scan(1e-2, 1e4))
+    ref = sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **fixed)
+    assert ref.status == sj.Status.CROSSING
+    x_star = float(ref.value)
+    mdl = model("vonwagner")
+    values, _ = mdl.resolve(fixed, exclude=("Omega",))
+
+    def closed(a, b, half_width):
+        params = {k: jnp.asarray(v, jnp.float64).reshape(()) for k, v in values.items()}
+        h3 = critical_hurwitz._hurwitz_classifier(mdl, "Omega", params, scan).h3
+        lo, hi, ordered = critical_hurwitz._closed_bracket(mdl, "Omega", params, h3, a, b, half_width)
+        (f_lo, noise_lo), (f_hi, noise_hi) = (critical_hurwitz._value(mdl, "Omega", params, x) for x in (lo, hi))
+        return lo, hi, ordered, ((f_lo <= 0) | noise_lo) & ((f_hi > 0) | noise_hi)
+
+    j = int(np.searchsorted(scan, x_star))
+    half_width = 0.5 * search.rtol * scan[j - 1]
+    with sj._precision.float64():
+        run = jax.jit(closed)
+        brackets = {"the scan's": (scan[j - 1], scan[j]), "below x*": (x_star * (1 - 1e-3), x_star * (1 - 1e-7)),
+                    "above x*": (x_star * (1 + 1e-7), x_star * (1 + 1e-3))}
+        got = {name: tuple(np.asarray(v) for v in run(a, b, half_width)) for name, (a, b) in brackets.items()}
+    for name, (lo, hi, ordered, values_ordered) in got.items():
+        # the closed bracket holds the crossing, and the value says so (both
+        # ends within 1e-10 of LAPACK's x*: its search ends in a bracket of
+        # rtol = 1e-12 too, but its growth rates' rounding near the crossing
+        # moves that bracket by a few 1e-12, measured 2.7e-12 here)
+        assert values_ordered, name
+        np.testing.assert_allclose([lo, hi], x_star, rtol=1e-10, err_msg=name)
+        assert bool(ordered) == (name == "the scan's"), name
 
 
 def test_undamped_coalescence_goes_to_the_reference_search():
