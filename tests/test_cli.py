@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -133,7 +134,7 @@ def test_bench_command_writes_every_row(tmp_path):
     # a tiny run: the rows exist, accuracy is checked against LAPACK, nothing about speed
     out, md = tmp_path / "bench.json", tmp_path / "bench.md"
     res = invoke("bench", "--points", "4096", "--critical-points", "256", "--sweep-points", "1024",
-                 "--reps", "1", "--no-experiments", "--out", str(out), "--markdown", str(md))
+                 "--reps", "1", "--min-time", "0", "--no-experiments", "--out", str(out), "--markdown", str(md))
     assert res.exit_code == 0, res.output
     data = json.loads(out.read_text())
     rows = {r["row"]: r for r in data["rows"]}
@@ -152,11 +153,13 @@ def test_bench_command_writes_every_row(tmp_path):
     assert any(r["row"].startswith("sweep end-to-end") for r in data["rows"])
 
 
-def test_bench_worker_measures_the_api_and_the_kernels_alone():
+def test_bench_worker_measures_the_api_and_the_kernels_alone(monkeypatch):
     # the cores experiment's worker (here in this process, unpinned): the public
     # calls, and in the one-core configuration the compiled kernels alone, whose
     # rates times the cores are the ceiling the closing table compares with
     from squealjax import benchmark
+
+    monkeypatch.setattr(benchmark, "MIN_STEADY_S", 0.0)  # one steady call each (as --min-time 0)
 
     out = benchmark.worker("one-core", 2048, 256, reps=1)
     for call in ("is_stable", "eigenvalues", "critical"):
@@ -165,6 +168,36 @@ def test_bench_worker_measures_the_api_and_the_kernels_alone():
     assert all(rate > 0 for rate in out["kernels_alone"].values())
     alone = benchmark.kernel_alone("critical", benchmark.make_points(300, omega=False), 1)
     assert alone["points"] == alone["chunk"] == 300 and alone["points_per_s"] > 0
+
+
+def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():
+    # every row is the best of its steady calls: at least --reps of them, and
+    # as many more as --min-time asks for (at most MAX_REPS); reps 0: the first
+    from squealjax import benchmark
+
+    def counter(seconds=0.0):
+        calls = []
+
+        def fn():
+            calls.append(1)
+            if seconds:
+                time.sleep(seconds)
+            return len(calls)
+
+        return fn, calls
+
+    fn, calls = counter()
+    out, first, best = benchmark.timed(fn, 3, min_time=0.0)
+    assert len(calls) == 4 and out == 4 and 0 <= best <= first + 1.0
+    fn, calls = counter()
+    benchmark.timed(fn, 3, min_time=1e9)  # a fast call and a long minimum: capped
+    assert len(calls) == 1 + benchmark.MAX_REPS
+    fn, calls = counter(0.02)
+    benchmark.timed(fn, 1, min_time=0.1)  # 0.1 s of 0.02 s calls: about 5 (sleep may overshoot)
+    assert 3 <= len(calls) - 1 <= 6
+    fn, calls = counter()
+    _, first, best = benchmark.timed(fn, 0, min_time=1e9)
+    assert len(calls) == 1 and best == first
 
 
 def test_bench_renders_a_result_file_and_rejects_what_is_not_one(tmp_path, capsys):

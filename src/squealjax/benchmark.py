@@ -85,16 +85,35 @@ def cpu_info() -> dict[str, object]:
     return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version()}
 
 
-def timed(fn, reps: int) -> tuple[object, float, float]:
-    """(result, first-call seconds, best steady-state seconds)."""
+#: :func:`timed` repeats a call at least this long in all (seconds of steady
+#: calls), so that a fast row is the best of many calls, as timeit's
+#: autorange does: on the 2-vCPU VMs this project runs on, a 40 ms call's
+#: best of 3 read 1.38e7 eigenvalue points/s in one run and its best of 10
+#: 2.53e7 in the next (the other core's load comes and goes). Baselines and
+#: kernels alike: every row is timed the same way.
+#: :func:`main` sets it from ``--min-time`` (and passes that on to its
+#: worker processes).
+MIN_STEADY_S = 1.0
+#: ... and at most this many steady calls.
+MAX_REPS = 50
+
+
+def timed(fn, reps: int, min_time: float | None = None) -> tuple[object, float, float]:
+    """(result, first-call seconds, best steady-state seconds): ``fn`` once,
+    then at least ``reps`` more times and until those took ``min_time`` in
+    all (default :data:`MIN_STEADY_S`; at most :data:`MAX_REPS` calls;
+    ``reps == 0``: the first call only)."""
+    min_time = MIN_STEADY_S if min_time is None else min_time
     t0 = time.perf_counter()
     out = fn()
     first = time.perf_counter() - t0
     best = first if reps == 0 else math.inf
-    for _ in range(reps):
+    done, spent = 0, 0.0
+    while reps and (done < reps or spent < min_time) and done < max(reps, MAX_REPS):
         t0 = time.perf_counter()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        best, done, spent = min(best, dt), done + 1, spent + dt
     return out, first, best
 
 
@@ -204,12 +223,13 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
         return r
 
     # -- eigenvalue baselines ---------------------------------------------
-    ref, first, best = timed(lambda: np.linalg.eigvals(A), max(1, reps // 2))
+    # the baselines get as many calls as the kernels they are compared with
+    ref, first, best = timed(lambda: np.linalg.eigvals(A), reps)
     row("numpy.linalg.eigvals (stacked 4x4)", "baseline-eig", n, first, best, note="LAPACK geev, the reference")
     with jax.enable_x64(True):
         vm = jax.jit(jax.vmap(jnp.linalg.eigvals))
         Aj = jnp.asarray(A)
-        lam, first, best = timed(lambda: np.asarray(jax.block_until_ready(vm(Aj))), max(1, reps // 2))
+        lam, first, best = timed(lambda: np.asarray(jax.block_until_ready(vm(Aj))), reps)
     sub = slice(0, min(n, 100_000))
     row("jax.jit(jax.vmap(jnp.linalg.eigvals))", "baseline-eig", n, first, best,
         accuracy={"max_rel_err": match_error(lam[sub], ref[sub])})
@@ -474,7 +494,8 @@ def worker(config: str, n: int, n_crit: int, reps: int = 3) -> dict:
 def run_worker(config: str, n: int, n_crit: int) -> dict:
     cfg = WORKER_CONFIGS[config]
     env = {**os.environ, **cfg["env"]}
-    cmd = _SELF + ["--worker", config, "--points", str(n), "--critical-points", str(n_crit)]
+    cmd = _SELF + ["--worker", config, "--points", str(n), "--critical-points", str(n_crit),
+                   "--min-time", str(MIN_STEADY_S)]
     if cfg.get("taskset"):
         if shutil.which("taskset") is None:
             return {"config": config, "error": ["taskset not found (util-linux): cannot pin to one core"]}
@@ -552,28 +573,19 @@ hi = 1e4
         spec = parse_spec(text, "<bench>")
     except Exception as exc:  # noqa: BLE001  (report, do not fail the benchmark)
         return {"row": "sweep end-to-end", "skipped": f"could not build the spec: {exc}"}
-    import squealjax as sj
     from squealjax.sweep.run import options_for
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.h5"
-        t0 = time.perf_counter()
-        run_sweep(spec, out, force=True)  # first run: compiles the chunk kernel
-        first = time.perf_counter() - t0
-        elapsed = math.inf
-        for _ in range(max(1, reps)):  # steady state (compiled kernels reused): best of reps, as every row
-            t0 = time.perf_counter()
-            run_sweep(spec, out, force=True)
-            elapsed = min(elapsed, time.perf_counter() - t0)
+        # the first run compiles the chunk kernel; then the steady state (compiled kernels reused), as every row
+        _, first, elapsed = timed(lambda: run_sweep(spec, out, force=True), max(1, reps))
         size = out.stat().st_size
     # the kernel alone on the same points, same chunk size, in memory
     mu, n0 = np.meshgrid(np.linspace(0.1, 0.9, side), np.linspace(500.0, 6000.0, side), indexing="ij")
     opts = options_for(spec)
-    kernel = math.inf
-    for _ in range(1 + max(1, reps)):  # the first call compiles (points vary in mu and N0 only, as in the sweep)
-        t0 = time.perf_counter()
-        opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, mu=mu.reshape(-1), N0=n0.reshape(-1))
-        kernel = min(kernel, time.perf_counter() - t0)
+    # the first call compiles (points vary in mu and N0 only, as in the sweep)
+    _, _, kernel = timed(lambda: opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, mu=mu.reshape(-1),
+                                                       N0=n0.reshape(-1)), max(1, reps))
     pps = side * side / elapsed
     return {
         "row": "sweep end-to-end (critical map -> HDF5)" + ("" if compression == "gzip" else f", compression {compression}"),
@@ -582,7 +594,7 @@ hi = 1e4
         "peak_rss_mb": peak_rss_mb(), "file_mb": size / 2**20, "kernel_s": kernel,
         "sweep_over_kernel": elapsed / kernel,
         "accuracy": {"sweep_over_kernel": elapsed / kernel, "kernel_s": kernel},
-        "note": f"mu x N0 grid, compression {compression}, kernel chunk {opts.chunk_size}; best of {max(1, reps)} runs after a first "
+        "note": f"mu x N0 grid, compression {compression}, kernel chunk {opts.chunk_size}; steady state as every row "
         "(its compile excluded, reported); "
         "kernel_s: Options.critical_result on the same points in memory",
     }
@@ -690,6 +702,7 @@ def markdown(result: dict) -> str:
 
 
 def main(argv=None, default_out: str = "bench.json", default_markdown: str | None = None) -> int:
+    global MIN_STEADY_S  # --min-time, for timed() in this process
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=1 << 20, help="points of the stability/eigenvalue rows")
     ap.add_argument("--critical-points", type=int, default=1 << 20,
@@ -697,7 +710,10 @@ def main(argv=None, default_out: str = "bench.json", default_markdown: str | Non
     ap.add_argument("--critical-ref-points", type=int, default=2048, help="points of the LAPACK critical row")
     ap.add_argument("--numpy-critical-points", type=int, default=1024, help="points of the numpy bisection")
     ap.add_argument("--sweep-points", type=int, default=1 << 20, help="points of the sweep row (0: skip)")
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=3, help="steady-state calls of each row at least (the best counts)")
+    ap.add_argument("--min-time", type=float, default=MIN_STEADY_S,
+                    help="and repeat a row's call until its steady calls took this long, in seconds (at most "
+                    f"{MAX_REPS} calls; default: %(default)s)")
     ap.add_argument("--no-experiments", action="store_true", help="skip the cores and cache experiments")
     ap.add_argument("--out", default=default_out, help="JSON file to write (default: %(default)s)")
     ap.add_argument("--markdown", metavar="PATH", default=default_markdown,
@@ -707,6 +723,9 @@ def main(argv=None, default_out: str = "bench.json", default_markdown: str | Non
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--cache-worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if not args.min_time >= 0:
+        ap.error(f"--min-time must be >= 0 seconds, got {args.min_time}")
+    MIN_STEADY_S = args.min_time
 
     if args.worker:
         print(json.dumps(worker(args.worker, args.points, args.critical_points, args.reps)))

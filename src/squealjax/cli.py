@@ -581,7 +581,9 @@ def bench_command(
     points: Annotated[int, typer.Option(min=1024, help="Points of the stability and eigenvalue rows.")] = 1 << 20,
     critical_points: Annotated[int, typer.Option(min=64, help="Points of the critical-speed row.")] = 1 << 16,
     sweep_points: Annotated[int, typer.Option(min=0, help="Points of the end-to-end sweep row (0: skip it).")] = 1 << 20,
-    reps: Annotated[int, typer.Option(min=1, help="Steady-state repetitions per row (the best counts).")] = 3,
+    reps: Annotated[int, typer.Option(min=1, help="Steady-state repetitions per row at least (the best counts).")] = 3,
+    min_time: Annotated[float, typer.Option(min=0.0, help="Repeat each row's call until its steady calls took this "
+                                                          "long (seconds; at most 50 calls).")] = 1.0,
     experiments: Annotated[bool, typer.Option("--experiments/--no-experiments",
                                               help="Also measure 1 vs 2 cores and the compilation cache "
                                                    "(fresh processes).")] = True,
@@ -603,7 +605,7 @@ def bench_command(
     from squealjax import benchmark
 
     argv = ["--points", str(points), "--critical-points", str(critical_points), "--sweep-points",
-            str(sweep_points), "--reps", str(reps), "--out", str(out),
+            str(sweep_points), "--reps", str(reps), "--min-time", str(min_time), "--out", str(out),
             "--critical-ref-points", str(min(2048, critical_points)),
             "--numpy-critical-points", str(min(1024, critical_points))]
     if not experiments:
