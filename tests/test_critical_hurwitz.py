@@ -324,6 +324,57 @@ def test_critical_of_other_models_matches_the_core_search(name, over, lo, hi):
     np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
 
 
+@pytest.mark.parametrize("name, over, lo, hi", [("shin", "N", 0.0, 5000.0), ("popp", "mu", 0.0, 2.0)])
+def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, name, over, lo, hi):
+    # A crossing pair that is not nearly normal (kappa_hat > 1 + KAPPA_SLACK:
+    # about half of Shin's random crossings and all of Popp's) has the
+    # reference's boundary at max Re(lambda) = base * kappa, up to (kappa - 1)
+    # 1e-7 relative from the fast kernels' base. Such points take the kappa
+    # pass (critical_point_hurwitz_kappa), not the reference search, and its
+    # answers are LAPACK's search's.
+    rng = np.random.default_rng(17)
+    p = R.random_params(name, rng, 400, exclude=(over,))
+    handed = {}
+    evaluate = batching.evaluate
+
+    def counting(point_fn, static, values, shape, chunk_size=batching.DEFAULT_CHUNK_SIZE, at=None, **kw):
+        handed[point_fn.__name__] = handed.get(point_fn.__name__, 0) + (len(at) if at is not None else -1)
+        return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
+
+    monkeypatch.setattr(batching, "evaluate", counting)
+    fast = sj.critical_result(name, over, lo, hi, **p)
+    monkeypatch.undo()
+    ref = sj.Options(method="eigenvalues").critical_result(name, over, lo, hi, **p)
+    np.testing.assert_array_equal(fast.status, ref.status)
+    np.testing.assert_array_equal(fast.changes, ref.changes)
+    crossing = fast.status == sj.Status.CROSSING
+    np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
+    # the pass ran on a good share of the crossings and vouched for most of
+    # what it got: the reference search took less than half of them
+    # (measured on 400 points: Shin 96 to the kappa pass, 9 to the
+    # reference search; Popp 138 and 53)
+    skewed = handed.get("critical_point_hurwitz_kappa", 0)
+    assert skewed > crossing.sum() // 4
+    assert handed.get("_critical_point", 0) < skewed // 2
+    # and it is the shifted boundary that matches: the same points refined at
+    # base itself (the long pass) are off by (kappa - 1) times the
+    # tolerance's shift, far more than these answers (measured at the worst
+    # point: Shin 2.3e-10 against 3.6e-12, Popp 5.4e-8 against 1.4e-12; a check of
+    # the second refinement's shift)
+    mdl = model(name)
+    values, shape = mdl.resolve(p, exclude=(over,))
+    search = sj.Search()
+    static = (mdl, over, tuple(float(x) for x in search.scan(lo, hi)), search.is_log(lo, hi), search.rtol)
+    first = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape)[3])
+    at = np.flatnonzero(first == critical_hurwitz.FALLBACK_KAPPA)
+    at = at[np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_kappa, static, values, shape,
+                                         at=at)[3]) == critical_hurwitz.FALLBACK_NONE]
+    unshifted = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, static, values, shape,
+                                             at=at)[0])
+    off = np.max(np.abs(unshifted - ref.value[at]) / ref.value[at])
+    assert np.max(np.abs(fast.value[at] - ref.value[at]) / ref.value[at]) < 0.1 * off
+
+
 def test_padding_and_chunking_give_identical_results():
     rng = np.random.default_rng(8)
     p = R.random_params("vonwagner", rng, 300, exclude=("Omega",))

@@ -86,7 +86,12 @@ Fallback. A point is flagged (``fallback != 0``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
 a crossing with ``kappa_hat > 1 + KAPPA_SLACK`` (e.g. every undamped
 coalescence, where kappa is unbounded), a bracket whose ends do not have
-opposite signs, or ITP not converging in :data:`ITP_STEPS` steps. Slow
+opposite signs, or ITP not converging in :data:`ITP_STEPS` steps. A
+crossing vouched for in every way but ``kappa_hat``, up to
+:data:`KAPPA_SHIFT_LIMIT`, is refined again at the reference's own boundary
+``base * kappa_hat`` (:func:`critical_point_hurwitz_kappa`, flag
+:data:`FALLBACK_KAPPA`; about half of Shin's random crossings and all of
+Popp's, which the reference search took before). Slow
 crossings and, after a Laurent scan, crossings next to a scan value (the
 value in the band, or a bracket end on which the one shift and the
 refinement's per-value base disagree) are first rerun by
@@ -94,8 +99,8 @@ refinement's per-value base disagree) are first rerun by
 per-value scan, whose band is narrower (measured: it decides crossings
 within 1e-6 relative of a scan value, not within 1e-7; 8 of the 10 that 2^20
 random von Wagner points flag, in two samples).
-:meth:`squealjax.Options.critical_result` reruns what is still flagged with
-the reference search on the tiered indicator (~5 ms for a few points, a
+:meth:`squealjax.Options.critical_result` runs the kappa pass after it,
+and reruns what is still flagged with the reference search on the tiered indicator (~5 ms for a few points, a
 step costing ~30 us however few). The kernel itself never raises.
 """
 
@@ -117,6 +122,22 @@ from squealjax.kernels.critical import MAX_SCAN_POINTS, Status
 #: with ``kappa_hat <= 1 + KAPPA_SLACK`` are within 1e-9 of the reference
 #: (von Wagner's have ``kappa`` < 1.003); the others go to the reference search.
 KAPPA_SLACK = 1e-2
+#: Crossings with ``1 + KAPPA_SLACK < kappa_hat <= KAPPA_SHIFT_LIMIT`` are
+#: refined again at the reference's own boundary, ``max Re(lambda) = base *
+#: kappa_hat`` (:func:`critical_point_hurwitz_kappa`, flagged
+#: :data:`FALLBACK_KAPPA`) instead of by the reference search: on random
+#: points of Shin's and Popp's models about half and all of the crossings
+#: have ``kappa_hat > 1 + KAPPA_SLACK`` (Popp's median ~27). Beyond the limit
+#: (nearly defective pairs, e.g. undamped coalescences, where kappa is
+#: unbounded and LAPACK's eigenvalues carry errors ~ sqrt(eps)) the reference
+#: search decides.
+KAPPA_SHIFT_LIMIT = 1e3
+#: :func:`critical_point_hurwitz_kappa` vouches for its crossing only where
+#: ``kappa_hat`` at it is within this relative amount of the ``kappa_hat``
+#: its boundary was solved with (where the first crossing at ``base`` was):
+#: the crossing then moves by at most this fraction of the tolerance's shift
+#: ``(kappa - 1)`` times < 1e-7 relative.
+KAPPA_AGREEMENT = 1e-3
 #: The refinement stops where the value (``H3 / T``, or ``c_i`` over its
 #: bound, near the root) is this many eps from zero: about its rounding noise
 #: for von Wagner's model (measured 1e-16 to 1e-15), so the answer is as good
@@ -143,6 +164,9 @@ ITP_KAPPA1 = 0.05
 #: for the reference search (rounding band, ill-conditioned crossing, bad
 #: bracket); ITP not converged in the steps given (rerun with more).
 FALLBACK_NONE, FALLBACK_REFERENCE, FALLBACK_STEPS = 0, 1, 2
+#: ... and a crossing vouched for in every way but ``kappa_hat > 1 +
+#: KAPPA_SLACK`` (rerun with :func:`critical_point_hurwitz_kappa`).
+FALLBACK_KAPPA = 3
 #: ITP steps per point in the first pass: vmapped, every point runs all of
 #: them (~15 ns each per point), so the count is what von Wagner's crossings
 #: need: 6 with :data:`ITP_KAPPA1` = 0.05 (see there; 8 with 0.2). The rare
@@ -174,11 +198,12 @@ BOUND_GROUP_MAX = 16
 BOUND_LOOSENESS = 32.0
 
 __all__ = [
-    "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK", "ITP_STEPS",
-    "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_SLACK", "LONG_ITP_STEPS", "NOISE_LEVEL",
+    "FALLBACK_KAPPA", "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK",
+    "ITP_STEPS", "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_AGREEMENT", "KAPPA_SHIFT_LIMIT", "KAPPA_SLACK",
+    "LONG_ITP_STEPS", "NOISE_LEVEL",
     "SCAN_KERNELS", "SIGN_CHANGES", "SIGN_STABLE", "SIGN_UNKNOWN", "SIGN_UNSTABLE",
     "bound_group", "constant_sign", "critical_point_hurwitz", "critical_point_hurwitz_h3",
-    "critical_point_hurwitz_long",
+    "critical_point_hurwitz_kappa", "critical_point_hurwitz_long",
 ]
 
 
@@ -196,12 +221,26 @@ def _classify(model, over, params, x):
     return stable, unstable
 
 
-def _value(model, over, params, x):
-    """``(value, noise)``: the shifted test's continuous value at ``s = base``
-    (> 0: unstable); ``noise`` where it is within :data:`NOISE_LEVEL` eps of
-    zero (no sign is meaningful there)."""
+def _classify_two_shifts(model, over, params, x):
+    """``(stable, unstable)`` by the reference's rule itself, whatever the
+    eigenvalues' condition numbers: stable where the shifted test proves
+    ``max Re(lambda) < base`` (so below ``base * kappa_i`` for every
+    eigenvalue), unstable where it proves ``max Re(lambda) > base *
+    KAPPA_CAP`` (above every capped tolerance); neither in between, a band
+    ~1e-6 relative wide in the growth rate (tier 1's two shifts, at
+    ``base`` itself)."""
     _, a, sums, base, _ = _node(model, over, params, x)
-    value, _, _ = quartic._shifted_hurwitz(a, sums, base, one_division=True)
+    _, stable, _ = quartic._shifted_hurwitz(a, sums, base)
+    _, _, unstable = quartic._shifted_hurwitz(a, sums, base * quartic.KAPPA_CAP)
+    return stable, unstable
+
+
+def _value(model, over, params, x, factor=1.0):
+    """``(value, noise)``: the shifted test's continuous value at ``s = base
+    * factor`` (> 0: unstable); ``noise`` where it is within
+    :data:`NOISE_LEVEL` eps of zero (no sign is meaningful there)."""
+    _, a, sums, base, _ = _node(model, over, params, x)
+    value, _, _ = quartic._shifted_hurwitz(a, sums, base * factor, one_division=True)
     return value, jnp.abs(value) <= NOISE_LEVEL * quartic._EPS
 
 
@@ -464,14 +503,14 @@ ESTIMATE_NEWTON_STEPS = 4
 CLOSE_FRACTION = 0.9
 
 
-def _itp(model, over, params, a, b, half_width, crossing, steps):
+def _itp(model, over, params, a, b, half_width, crossing, steps, factor=1.0):
     """``(a, b, ordered, converged)``: ITP on the value (see the module
-    docstring) from the scan bracket ``[a, b]`` for ``steps`` steps to a
-    bracket of width ``2 * half_width``; ``ordered``: the value is ``<= 0``
-    at ``a`` and ``> 0`` at ``b``, each at its own base tolerance (else the
-    bracket is left as it is)."""
-    fa, _ = _value(model, over, params, a)
-    fb, _ = _value(model, over, params, b)
+    docstring; at ``s = base * factor``) from the scan bracket ``[a, b]``
+    for ``steps`` steps to a bracket of width ``2 * half_width``;
+    ``ordered``: the value is ``<= 0`` at ``a`` and ``> 0`` at ``b``, each at
+    its own base tolerance (else the bracket is left as it is)."""
+    fa, _ = _value(model, over, params, a, factor)
+    fb, _ = _value(model, over, params, b, factor)
     ordered = (fa <= 0) & (fb > 0)
     steps_half = jnp.ceil(jnp.log2(jnp.maximum((b - a) / (2.0 * half_width), 1.0)))
     kappa1 = ITP_KAPPA1 / (b - a)
@@ -491,7 +530,7 @@ def _itp(model, over, params, a, b, half_width, crossing, steps):
         xt = jnp.where(delta <= jnp.abs(mid - xf), xf + sigma * delta, mid)
         x = jnp.where(jnp.abs(xt - mid) <= r, xt, mid - sigma * r)
         x = jnp.clip(x, a, b)
-        fx, noise = _value(model, over, params, x)
+        fx, noise = _value(model, over, params, x, factor)
         # within rounding noise of the root (~1e-11 relative for von Wagner's
         # model): no sign below this is meaningful, so the search ends at x
         up = (fx > 0) | noise
@@ -537,7 +576,7 @@ def _closed_bracket(model, over, params, h3, a, b, half_width):
 
 
 def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None, hurwitz_scan=False,
-                           general_scan=False):
+                           general_scan=False, kappa_shift=False):
     """Critical value of ``over`` at one point of a two-DOF model.
 
     Args:
@@ -565,16 +604,22 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
             (as the refinement evaluates it), not from the Laurent
             coefficients with one shift a point (~3x the scan's cost): the
             second pass's scan (:func:`critical_point_hurwitz_long`).
+        kappa_shift: the scan by :func:`_classify_two_shifts` (the
+            reference's rule whatever ``kappa``), and the crossing refined
+            a second time at ``base * kappa_hat`` (see
+            :func:`critical_point_hurwitz_kappa`); implies ``general_scan``.
 
     Returns:
         ``(value, status, changes, fallback)``: as
         :func:`squealjax.kernels.critical.critical_point` (float64, int8,
         int32), plus int8 ``fallback``: :data:`FALLBACK_NONE` (trusted),
         :data:`FALLBACK_REFERENCE` (rerun with the reference search, see the
-        module docstring) or :data:`FALLBACK_STEPS` (rerun with
+        module docstring), :data:`FALLBACK_STEPS` (rerun with
         :func:`critical_point_hurwitz_long`: ITP did not converge in
         ``steps``, or, after a Laurent scan, a crossing next to a scan value,
-        see the code).
+        see the code) or :data:`FALLBACK_KAPPA` (rerun with
+        :func:`critical_point_hurwitz_kappa`); with ``kappa_shift`` only
+        the first two.
     """
     scan_values = scan
     scan = jnp.asarray(scan, dtype=jnp.float64)
@@ -587,6 +632,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     # it once per carry (4x the work, measured); one carry, one evaluation.
     bits = MAX_SCAN_POINTS.bit_length()  # scan index + 1 and change count fit
 
+    general_scan = general_scan or kappa_shift
     classify = None
     if not general_scan:
         classify = (_hurwitz_classifier if hurwitz_scan else _laurent_classifier)(model, over, params, scan_values)
@@ -598,7 +644,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         unroll = GENERAL_SCAN_UNROLL
 
         def classify(i):
-            return _classify(model, over, params, scan[i])
+            return (_classify_two_shifts if kappa_shift else _classify)(model, over, params, scan[i])
 
     def unpack(state):  # (first unstable index + 1, changes, previous flag, band flag)
         return (state & ((1 << bits) - 1), (state >> bits) & ((1 << bits) - 1),
@@ -654,7 +700,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     # point without a crossing refines a dummy bracket (its result is
     # discarded) so every point runs the same code.
     j = jnp.clip(first, 1, size - 1)
-    a, b = scan[j - 1], scan[j]
+    a, b = scan_a, scan_b = scan[j - 1], scan[j]
     half_width = 0.5 * rtol * (a if log_spacing else jnp.abs(b))
     h3 = getattr(classify, "h3", None)
     if h3 is not None:
@@ -664,8 +710,24 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         a, b, ordered, converged = _itp(model, over, params, a, b, half_width, crossing,
                                         ITP_STEPS if steps is None else steps)
     kappa = _kappa_hat(model, over, params, b)
+    if kappa_shift:
+        # the reference's boundary max Re(lambda) = base * kappa, with kappa
+        # that of the crossing pair where max Re(lambda) = base (the two
+        # crossings are < (kappa - 1) 1e-7 relative apart, where kappa_hat
+        # barely moves: checked at the new crossing)
+        trusted = (kappa <= KAPPA_SHIFT_LIMIT) & ordered & converged
+        a, b, ordered, converged = _itp(model, over, params, scan_a, scan_b, half_width, crossing, LONG_ITP_STEPS,
+                                        factor=jnp.clip(kappa, 1.0, KAPPA_SHIFT_LIMIT))
+        moved = jnp.abs(_kappa_hat(model, over, params, b) - kappa)
+        ordered = ordered & trusted & (moved <= KAPPA_AGREEMENT * kappa)
     value = jnp.where(crossing, b, jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
+    if kappa_shift:
+        vouched = ~band & (~crossing | (ordered & converged & jnp.isfinite(value)))
+        fallback = jnp.where(vouched, FALLBACK_NONE, FALLBACK_REFERENCE)
+        return value, status, changes, fallback.astype(jnp.int8)
     vouched = ~band & (~crossing | (ordered & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
+    # a crossing vouched for but for kappa_hat: refined again at base * kappa_hat
+    kappa_only = ~band & crossing & ordered & jnp.isfinite(value) & (kappa <= KAPPA_SHIFT_LIMIT) & ~vouched
     # A crossing next to a scan value: the value in the scan's rounding band
     # (the Laurent scans' bound is up to BAND_FACTOR * 32 times the rounding,
     # ~1e-11 to 1e-9 of H3's terms, so a crossing within ~1e-6 relative of a
@@ -676,7 +738,7 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     # the reference search's cost; it hands on the rest.
     retry = one_shift & crossing & (band | ~ordered)
     fallback = jnp.where(retry | (vouched & crossing & ~converged), FALLBACK_STEPS,
-                         jnp.where(vouched, FALLBACK_NONE, FALLBACK_REFERENCE))
+                         jnp.where(vouched, FALLBACK_NONE, jnp.where(kappa_only, FALLBACK_KAPPA, FALLBACK_REFERENCE)))
     return value, status, changes, fallback.astype(jnp.int8)
 
 
@@ -689,6 +751,24 @@ def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
     :data:`FALLBACK_REFERENCE`."""
     return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS,
                                   general_scan=True)
+
+
+def critical_point_hurwitz_kappa(model, over, scan, log_spacing, rtol, params):
+    """:func:`critical_point_hurwitz` for crossings whose pair is not
+    nearly normal (the points flagged :data:`FALLBACK_KAPPA`: ``1 +
+    KAPPA_SLACK < kappa_hat <= KAPPA_SHIFT_LIMIT``), where the reference's
+    boundary ``max Re(lambda) = base * kappa`` is too far from the fast
+    kernels' ``max Re(lambda) = base`` (up to ``(kappa - 1)`` times 1e-7
+    relative). Its scan decides each value by the reference's rule for any
+    ``kappa`` (:func:`_classify_two_shifts`); its refinement finds the
+    crossing at ``base`` (ITP, :data:`LONG_ITP_STEPS`), takes ``kappa_hat``
+    there and finds the crossing again at ``base * kappa_hat`` from the
+    same scan bracket, vouched for where ``kappa_hat`` there agrees to
+    :data:`KAPPA_AGREEMENT`. What it cannot vouch for is flagged
+    :data:`FALLBACK_REFERENCE`. Three times the long pass's refinement, on a
+    few points: far less than the reference search it replaces."""
+    return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS,
+                                  kappa_shift=True)
 
 
 def critical_point_hurwitz_h3(model, over, scan, log_spacing, rtol, params):
