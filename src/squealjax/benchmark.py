@@ -295,17 +295,18 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     cvalues, cshape = sj.model("vonwagner").resolve(cpoints, exclude=("Omega",))
     with jax.enable_x64(True):
         codes = np.asarray(batching.evaluate(critical_hurwitz.constant_sign, critical_static()[:3], cvalues, cshape))
-        flagged = 0  # points the scan kernels and the second pass (as the API runs them) hand on to the tiered search
+        # points the scan kernels and the later passes (as the API runs them) hand on to the tiered search
+        flags = np.full(codes.shape, critical_hurwitz.FALLBACK_NONE, np.int8)
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
             at = np.flatnonzero(codes == code)
             if at.size:
-                flags = np.asarray(batching.evaluate(kernel, critical_static(), cvalues, cshape, at=at)[3])
-                flagged += int(np.sum(flags == critical_hurwitz.FALLBACK_REFERENCE))
-                again = at[flags == critical_hurwitz.FALLBACK_STEPS]
-                if again.size:
-                    flags = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, critical_static(),
-                                                         cvalues, cshape, at=again)[3])
-                    flagged += int(np.sum(flags != critical_hurwitz.FALLBACK_NONE))
+                flags[at] = np.asarray(batching.evaluate(kernel, critical_static(), cvalues, cshape, at=at)[3])
+        for flag, kernel in ((critical_hurwitz.FALLBACK_STEPS, critical_hurwitz.critical_point_hurwitz_long),
+                             (critical_hurwitz.FALLBACK_KAPPA, critical_hurwitz.critical_point_hurwitz_kappa)):
+            again = np.flatnonzero(flags == flag)
+            if again.size:
+                flags[again] = np.asarray(batching.evaluate(kernel, critical_static(), cvalues, cshape, at=again)[3])
+        flagged = int(np.sum(flags != critical_hurwitz.FALLBACK_NONE))
     scanned_share = float(np.mean(np.isin(codes, list(critical_hurwitz.SCAN_KERNELS))))
     h3_share = float(np.mean(codes == critical_hurwitz.SIGN_CHANGES))
     a, b = res.value[:n_crit_ref], ref_res.value
