@@ -339,7 +339,69 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
         accuracy={"max_rel_diff_vs_auto": nrel},
         note=f"vectorised over {n_numpy_crit} points, timed once and extrapolated per point; "
         "bare sign of max Re (no tolerance), so values differ by the tolerance's ~1e-9")
+
+    # -- critical parameter of the other two-DOF models ----------------------
+    for name, over, lo, hi in OTHER_CRITICAL:
+        opoints = spread_points(name, over, min(n_crit, OTHER_CRITICAL_POINTS), seed=4)
+        ores, ofirst, obest = timed(lambda: sj.critical_result(name, over, lo, hi, **opoints), reps)
+        handed = _handed_counts(lambda: sj.critical_result(name, over, lo, hi, **opoints))  # compiled by now
+        nref_o = min(len(next(iter(opoints.values()))), n_crit_ref // 4)
+        sub_o = {k: v[:nref_o] for k, v in opoints.items()}
+        oref = sj.Options(method="eigenvalues").critical_result(name, over, lo, hi, **sub_o)
+        a, b = ores.value[:nref_o], oref.value
+        both = np.isfinite(a) & np.isfinite(b)
+        row(f"squealjax critical {over} (auto), {name}", "critical-other", ores.value.size, ofirst, obest,
+            accuracy={"max_rel_diff_vs_eigenvalues": float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both])))
+                      if both.any() else 0.0,
+                      "status_disagreements": int(np.sum(ores.status[:nref_o] != oref.status)),
+                      "compared_points": int(nref_o),
+                      "kappa_pass_share": handed.get("critical_point_hurwitz_kappa", 0) / ores.value.size,
+                      "tiered_search_share": handed.get("_critical_point", 0) / ores.value.size},
+            note=f"{over} over [{lo:g}, {hi:g}], every other parameter at its default times a random factor in "
+            "[1/2, 2]; shares: points handed to the kappa pass and to the tiered search")
     return rows
+
+
+#: Critical-parameter rows of the other built-in two-DOF models: ``(model,
+#: over, lo, hi)``, on :data:`OTHER_CRITICAL_POINTS` points each (their
+#: crossings' pairs are not nearly normal, so they exercise the kappa pass
+#: and the tiered search that von Wagner's hardly use).
+OTHER_CRITICAL = (("shin", "N", 0.0, 5000.0), ("popp", "mu", 0.0, 2.0))
+OTHER_CRITICAL_POINTS = 1 << 14
+
+
+def spread_points(name: str, over: str, n: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``n`` random points of model ``name``: every parameter but ``over``
+    (and those whose default follows a rule) at its default times a
+    log-uniform factor in ``[1/2, 2]`` (within the bounds of every built-in
+    model's parameters, whose defaults are positive or unbounded)."""
+    import squealjax as sj
+
+    rng = np.random.default_rng(seed)
+    return {p.name: p.default * np.exp(rng.uniform(-math.log(2.0), math.log(2.0), n))
+            for p in sj.model(name).parameters if p.name != over and p.default_rule is None and p.default != 0}
+
+
+def _handed_counts(call) -> dict[str, int]:
+    """How many points each later pass of one ``call`` ran on: the
+    :func:`squealjax.kernels.batching.evaluate` calls with ``at``, by kernel
+    name (the call's result is discarded)."""
+    from squealjax.kernels import batching
+
+    counts: dict[str, int] = {}
+    evaluate = batching.evaluate
+
+    def counting(point_fn, *args, at=None, **kw):
+        if at is not None:
+            counts[point_fn.__name__] = counts.get(point_fn.__name__, 0) + len(at)
+        return evaluate(point_fn, *args, at=at, **kw)
+
+    batching.evaluate = counting
+    try:
+        call()
+    finally:
+        batching.evaluate = evaluate
+    return counts
 
 
 #: The per-point kernels behind each public call, as :func:`kernel_alone` runs them.
