@@ -152,7 +152,8 @@ def test_bench_command_writes_every_row(tmp_path):
     assert crit["status_disagreements"] == 0 and crit["max_rel_diff_vs_eigenvalues"] < 1e-9
     for name in ("squealjax critical N (auto), shin", "squealjax critical mu (auto), popp"):  # the other models
         other = rows[name]["accuracy"]
-        assert other["status_disagreements"] == 0 and other["max_rel_diff_vs_eigenvalues"] < 1e-9
+        assert other["status_disagreements"] == 0 and other["changes_disagreements"] == 0
+        assert other["max_rel_diff_vs_eigenvalues"] < 1e-9
         assert other["compared_points"] > 0
     assert any(r["row"].startswith("sweep end-to-end") for r in data["rows"])
 

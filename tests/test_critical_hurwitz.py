@@ -367,8 +367,11 @@ def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, na
     static = (mdl, over, tuple(float(x) for x in search.scan(lo, hi)), search.is_log(lo, hi), search.rtol)
     first = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape)[3])
     at = np.flatnonzero(first == critical_hurwitz.FALLBACK_KAPPA)
-    at = at[np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_kappa, static, values, shape,
-                                         at=at)[3]) == critical_hurwitz.FALLBACK_NONE]
+    flags = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_kappa, static, values, shape,
+                                         at=at)[3])
+    # the pass vouches or hands on to the reference search, nothing else
+    assert set(np.unique(flags)) <= {critical_hurwitz.FALLBACK_NONE, critical_hurwitz.FALLBACK_REFERENCE}
+    at = at[flags == critical_hurwitz.FALLBACK_NONE]
     unshifted = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, static, values, shape,
                                              at=at)[0])
     off = np.max(np.abs(unshifted - ref.value[at]) / ref.value[at])

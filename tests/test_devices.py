@@ -315,6 +315,7 @@ def test_spread_kernels_call_no_lapack(name):
     over = next(p for p in ("Omega", "mu", "alpha") if p in mdl.parameter_names)
     scan = tuple(float(x) for x in sj.Options().search.scan(1e-2, 1e4))
     for fn in (critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3,
+               critical_hurwitz.critical_point_hurwitz_long, critical_hurwitz.critical_point_hurwitz_kappa,
                critical_hurwitz.constant_sign):
         static = (mdl, over, scan) if fn is critical_hurwitz.constant_sign else (mdl, over, scan, True, 1e-10)
         prims = _kernel_primitives(fn, static, mdl, exclude=(over,))

@@ -337,9 +337,11 @@ class Options:
             if indicator is not quartic.hurwitz_indicator:
                 value, status, changes = batching.evaluate(_critical_point, static, values, shape, self.chunk_size)
                 return CriticalResult(value, status, changes, over, lo, hi)
-            # Two-DOF fast path: scan + ITP on the Hurwitz condition; the points
-            # it cannot vouch for (rounding band, ill-conditioned crossings)
-            # are searched again with the tiered indicator, as before.
+            # Two-DOF fast path: scan + ITP on the Hurwitz condition; slow
+            # crossings get a second pass with more steps, skewed ones (kappa_hat
+            # > 1 + KAPPA_SLACK) one at the reference's boundary base * kappa_hat,
+            # and the points none of them can vouch for (rounding bands, nearly
+            # defective crossings) are searched again with the tiered indicator.
             fast = (mdl, over, scan, log, self.search.rtol)
             value, status, changes, fallback = self._critical_fast(mdl, over, scan, fast, values, shape, signs)
             slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)

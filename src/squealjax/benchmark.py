@@ -101,8 +101,8 @@ MAX_REPS = 50
 def timed(fn, reps: int, min_time: float | None = None) -> tuple[object, float, float]:
     """(result, first-call seconds, best steady-state seconds): ``fn`` once,
     then at least ``reps`` more times and until those took ``min_time`` in
-    all (default :data:`MIN_STEADY_S`; at most :data:`MAX_REPS` calls;
-    ``reps == 0``: the first call only)."""
+    all (default :data:`MIN_STEADY_S`), but no more than ``max(reps,
+    MAX_REPS)`` times; ``reps == 0``: the first call only."""
     min_time = MIN_STEADY_S if min_time is None else min_time
     t0 = time.perf_counter()
     out = fn()
@@ -354,6 +354,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
             accuracy={"max_rel_diff_vs_eigenvalues": float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both])))
                       if both.any() else 0.0,
                       "status_disagreements": int(np.sum(ores.status[:nref_o] != oref.status)),
+                      "changes_disagreements": int(np.sum(ores.changes[:nref_o] != oref.changes)),
                       "compared_points": int(nref_o),
                       "kappa_pass_share": handed.get("critical_point_hurwitz_kappa", 0) / ores.value.size,
                       "tiered_search_share": handed.get("_critical_point", 0) / ores.value.size},
@@ -788,8 +789,15 @@ def main(argv=None, default_out: str = "bench.json", default_markdown: str | Non
     args = ap.parse_args(argv)
     if not args.min_time >= 0:
         ap.error(f"--min-time must be >= 0 seconds, got {args.min_time}")
-    MIN_STEADY_S = args.min_time
+    default_min_time, MIN_STEADY_S = MIN_STEADY_S, args.min_time
+    try:
+        return _main(ap, args)
+    finally:  # a caller's next timed() in this process (tests) gets the default again
+        MIN_STEADY_S = default_min_time
 
+
+def _main(ap: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """:func:`main` after its arguments are parsed."""
     if args.worker:
         print(json.dumps(worker(args.worker, args.points, args.critical_points, args.reps)))
         return 0

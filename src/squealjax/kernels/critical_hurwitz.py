@@ -120,7 +120,9 @@ from squealjax.kernels.critical import MAX_SCAN_POINTS, Status
 #: the tolerance's own shift of the boundary (< 1e-7 relative, see
 #: :data:`squealjax.kernels.state.STABILITY_TOLERANCE_FACTOR`), so crossings
 #: with ``kappa_hat <= 1 + KAPPA_SLACK`` are within 1e-9 of the reference
-#: (von Wagner's have ``kappa`` < 1.003); the others go to the reference search.
+#: (von Wagner's have ``kappa`` < 1.003); the others, up to
+#: :data:`KAPPA_SHIFT_LIMIT`, take the kappa pass, which solves ``max
+#: Re(lambda) = base * kappa_hat`` (:func:`critical_point_hurwitz_kappa`).
 KAPPA_SLACK = 1e-2
 #: Crossings with ``1 + KAPPA_SLACK < kappa_hat <= KAPPA_SHIFT_LIMIT`` are
 #: refined again at the reference's own boundary, ``max Re(lambda) = base *
@@ -132,12 +134,10 @@ KAPPA_SLACK = 1e-2
 #: unbounded and LAPACK's eigenvalues carry errors ~ sqrt(eps)) the reference
 #: search decides.
 KAPPA_SHIFT_LIMIT = 1e3
-#: :func:`critical_point_hurwitz_kappa` vouches for its crossing only where
-#: ``kappa_hat`` at it is within this relative amount of the ``kappa_hat``
-#: its boundary was solved with (where the first crossing at ``base`` was):
-#: the crossing then moves by at most this fraction of the tolerance's shift
-#: ``(kappa - 1)`` times < 1e-7 relative.
-KAPPA_AGREEMENT = 1e-3
+#: ... and only where ``kappa_hat`` at its crossing hardly depends on which
+#: shifted axis it is taken at (``base`` or ``base * kappa_hat``): within this
+#: relative amount (see :func:`critical_point_hurwitz`'s ``kappa_shift``).
+KAPPA_SENSITIVITY = 1e-3
 #: The refinement stops where the value (``H3 / T``, or ``c_i`` over its
 #: bound, near the root) is this many eps from zero: about its rounding noise
 #: for von Wagner's model (measured 1e-16 to 1e-15), so the answer is as good
@@ -199,7 +199,7 @@ BOUND_LOOSENESS = 32.0
 
 __all__ = [
     "FALLBACK_KAPPA", "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK",
-    "ITP_STEPS", "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_AGREEMENT", "KAPPA_SHIFT_LIMIT", "KAPPA_SLACK",
+    "ITP_STEPS", "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_SENSITIVITY", "KAPPA_SHIFT_LIMIT", "KAPPA_SLACK",
     "LONG_ITP_STEPS", "NOISE_LEVEL",
     "SCAN_KERNELS", "SIGN_CHANGES", "SIGN_STABLE", "SIGN_UNKNOWN", "SIGN_UNSTABLE",
     "bound_group", "constant_sign", "critical_point_hurwitz", "critical_point_hurwitz_h3",
@@ -226,9 +226,10 @@ def _classify_two_shifts(model, over, params, x):
     eigenvalues' condition numbers: stable where the shifted test proves
     ``max Re(lambda) < base`` (so below ``base * kappa_i`` for every
     eigenvalue), unstable where it proves ``max Re(lambda) > base *
-    KAPPA_CAP`` (above every capped tolerance); neither in between, a band
-    ~1e-6 relative wide in the growth rate (tier 1's two shifts, at
-    ``base`` itself)."""
+    KAPPA_CAP`` (above every capped tolerance); neither in between: growth
+    rates from ``base`` to ``base * KAPPA_CAP`` (a factor 6.7e7; 1e-9 to 0.2
+    1/s for von Wagner's model), tier 1's two shifts at ``base`` itself. A
+    point with a scan value there goes to the reference search."""
     _, a, sums, base, _ = _node(model, over, params, x)
     _, stable, _ = quartic._shifted_hurwitz(a, sums, base)
     _, _, unstable = quartic._shifted_hurwitz(a, sums, base * quartic.KAPPA_CAP)
@@ -244,14 +245,16 @@ def _value(model, over, params, x, factor=1.0):
     return value, jnp.abs(value) <= NOISE_LEVEL * quartic._EPS
 
 
-def _kappa_hat(model, over, params, x):
-    """Condition number of the crossing pair, estimated at ``base + i w``,
-    ``w^2 = c1 / c3`` of the quartic shifted by ``base`` (exact where the pair
-    sits on the shifted axis, as it does at the crossing); at ``base`` itself
-    where a real root crosses (``c0 <= 0``). Non-finite: the cap."""
+def _kappa_hat(model, over, params, x, factor=1.0):
+    """Condition number of the crossing pair, estimated at ``s + i w``, ``s =
+    base * factor``, ``w^2 = c1 / c3`` of the quartic shifted by ``s`` (exact
+    where the pair sits on that shifted axis, as it does at a crossing of
+    ``max Re(lambda) = s``); at ``s`` itself where a real root crosses (``c0
+    <= 0``). Non-finite: the cap."""
     (M, D, K), a, sums, base, bal = _node(model, over, params, x)
-    c0 = quartic._taylor_shift(a, base)[4]
-    kappa = quartic.pair_condition_number(M, D, K, a, base, bal, pair=c0 > 0)
+    shift = base * factor
+    c0 = quartic._taylor_shift(a, shift)[4]
+    kappa = quartic.pair_condition_number(M, D, K, a, shift, bal, pair=c0 > 0)
     return jnp.clip(jnp.where(jnp.isfinite(kappa), kappa, quartic.KAPPA_CAP), 1.0, quartic.KAPPA_CAP)
 
 
@@ -712,14 +715,29 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     kappa = _kappa_hat(model, over, params, b)
     if kappa_shift:
         # the reference's boundary max Re(lambda) = base * kappa, with kappa
-        # that of the crossing pair where max Re(lambda) = base (the two
-        # crossings are < (kappa - 1) 1e-7 relative apart, where kappa_hat
-        # barely moves: checked at the new crossing)
+        # that of the crossing pair where max Re(lambda) = base. Raising the
+        # shift from base to base * kappa moved the crossing from x_base to
+        # b, so kappa_hat at b (the pair on the axis shifted by base * kappa)
+        # differing by d would move it by ~ d |b - x_base| / (kappa - 1) more
+        # (the boundary is linear in the shift over so short a step): trusted
+        # where that is below half the final bracket's width. (An absolute
+        # bound on d, from the tolerance's shift < 1e-7 relative of von
+        # Wagner's model, let Popp's preloaded model's slower crossings be off
+        # by 1.7e-9, measured.)
         trusted = (kappa <= KAPPA_SHIFT_LIMIT) & ordered & converged
+        factor = jnp.clip(kappa, 1.0, KAPPA_SHIFT_LIMIT)
+        x_base = b
         a, b, ordered, converged = _itp(model, over, params, scan_a, scan_b, half_width, crossing, LONG_ITP_STEPS,
-                                        factor=jnp.clip(kappa, 1.0, KAPPA_SHIFT_LIMIT))
-        moved = jnp.abs(_kappa_hat(model, over, params, b) - kappa)
-        ordered = ordered & trusted & (moved <= KAPPA_AGREEMENT * kappa)
+                                        factor=factor)
+        moved = jnp.abs(_kappa_hat(model, over, params, b, factor) - kappa) * jnp.abs(b - x_base)
+        # The estimate is exact for the pair on the axis it is taken at, and
+        # off by O(distance from it / distance to the next eigenvalue): where
+        # the same point's estimate on the axis of base differs by more than
+        # KAPPA_SENSITIVITY, the pair is too close to another eigenvalue for
+        # it (Popp's preloaded model: LAPACK's kappa 3e4-9e4 where kappa_hat
+        # read 17-160, and crossings 2e-10 to 1.7e-9 off, all caught so).
+        sensitive = jnp.abs(_kappa_hat(model, over, params, b) - kappa) > KAPPA_SENSITIVITY * kappa
+        ordered = ordered & trusted & ~sensitive & (moved <= 0.5 * half_width * (factor - 1.0))
     value = jnp.where(crossing, b, jnp.where(status == Status.UNSTABLE_AT_LO, x0, jnp.nan))
     if kappa_shift:
         vouched = ~band & (~crossing | (ordered & converged & jnp.isfinite(value)))
@@ -747,8 +765,11 @@ def critical_point_hurwitz_long(model, over, scan, log_spacing, rtol, params):
     the per-value scan (``general_scan=True``): the second pass on the points
     the first one flags :data:`FALLBACK_STEPS`. Slow crossings converge here,
     and crossings next to a scan value are decided by the per-value test,
-    whose band is narrower; what it cannot vouch for is flagged
-    :data:`FALLBACK_REFERENCE`."""
+    whose band is narrower; a skewed crossing is flagged
+    :data:`FALLBACK_KAPPA` (for :func:`critical_point_hurwitz_kappa`), one
+    still not converged :data:`FALLBACK_STEPS`, and what it cannot vouch for
+    otherwise :data:`FALLBACK_REFERENCE` (the caller sends both of the last
+    to the reference search)."""
     return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS,
                                   general_scan=True)
 
@@ -763,10 +784,23 @@ def critical_point_hurwitz_kappa(model, over, scan, log_spacing, rtol, params):
     ``kappa`` (:func:`_classify_two_shifts`); its refinement finds the
     crossing at ``base`` (ITP, :data:`LONG_ITP_STEPS`), takes ``kappa_hat``
     there and finds the crossing again at ``base * kappa_hat`` from the
-    same scan bracket, vouched for where ``kappa_hat`` there agrees to
-    :data:`KAPPA_AGREEMENT`. What it cannot vouch for is flagged
-    :data:`FALLBACK_REFERENCE`. Three times the long pass's refinement, on a
-    few points: far less than the reference search it replaces."""
+    same scan bracket, vouched for where ``kappa_hat`` at the new crossing
+    (estimated on the axis shifted by ``base * kappa_hat``) agrees closely
+    enough that the difference moves the crossing by less than half the
+    final bracket (the move per unit of kappa is the one from ``base`` to
+    ``base * kappa_hat`` over ``kappa_hat - 1``), and where the estimate
+    hardly depends on the axis it is taken at (:data:`KAPPA_SENSITIVITY`:
+    else the pair is too close to another eigenvalue for it). What it cannot vouch for is flagged
+    :data:`FALLBACK_REFERENCE`; it returns no other flag. Three times the
+    long pass's refinement, on a few points: far less than the reference
+    search it replaces.
+
+    Assumed, as by the first pass's own ``kappa_hat`` check: one pair
+    crosses at a time. The shifted test compares ``max Re(lambda)`` with one
+    tolerance, the reference each eigenvalue with its own ``base *
+    kappa_i``; a second pair reaching its own tolerance between the two
+    crossings (within ``(kappa - 1)`` times < 1e-7 relative of the first: a
+    double Hopf point) would be missed."""
     return critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=LONG_ITP_STEPS,
                                   kappa_shift=True)
 
