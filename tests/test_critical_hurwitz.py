@@ -117,6 +117,18 @@ def test_critical_matches_the_core_search_on_random_vonwagner_points():
     np.testing.assert_array_equal(np.isnan(fast.value), np.isnan(ref.value))
 
 
+def _counting(handed):
+    """A stand-in for ``batching.evaluate`` that adds to ``handed`` the points
+    each kernel is handed with ``at`` (by name; -1 for a call on all points)."""
+    evaluate = batching.evaluate
+
+    def counting(point_fn, static, values, shape, chunk_size=batching.DEFAULT_CHUNK_SIZE, at=None, **kw):
+        handed[point_fn.__name__] = handed.get(point_fn.__name__, 0) + (len(at) if at is not None else -1)
+        return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
+
+    return counting
+
+
 def _kernel(name, over, lo, hi, p, search=sj.Search(), kernel=critical_hurwitz.critical_point_hurwitz):
     mdl = model(name)
     values, shape = mdl.resolve(p, exclude=(over,))
@@ -157,10 +169,6 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
     handed = {}
     evaluate = batching.evaluate
 
-    def counting(point_fn, static, values, shape, chunk_size=batching.DEFAULT_CHUNK_SIZE, at=None, **kw):
-        handed[point_fn.__name__] = handed.get(point_fn.__name__, 0) + (len(at) if at is not None else -1)
-        return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
-
     monkeypatch.setattr(critical_hurwitz, "ITP_STEPS", 3)
     monkeypatch.setattr(critical_hurwitz, "ESTIMATE_NEWTON_STEPS", 0)
     batching.clear_caches()  # both are read when the kernels are traced
@@ -171,7 +179,7 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
             slow = int((fallback == critical_hurwitz.FALLBACK_STEPS).sum())
             assert slow > 0.5 * crossing.sum(), kernel.__name__
             assert not (fallback[~crossing] == critical_hurwitz.FALLBACK_STEPS).any()
-        monkeypatch.setattr(batching, "evaluate", counting)
+        monkeypatch.setattr(batching, "evaluate", _counting(handed))
         two_pass = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     finally:
         batching.clear_caches()
@@ -237,13 +245,7 @@ def test_a_crossing_next_to_a_scan_value_is_decided_by_the_second_pass(monkeypat
     second = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, static, values, shape, 8)[3])
     np.testing.assert_array_equal(second, [critical_hurwitz.FALLBACK_NONE] * 3 + [critical_hurwitz.FALLBACK_REFERENCE])
     handed = {}
-    evaluate = batching.evaluate
-
-    def counting(point_fn, static, values, shape, chunk_size=batching.DEFAULT_CHUNK_SIZE, at=None, **kw):
-        handed[point_fn.__name__] = handed.get(point_fn.__name__, 0) + (len(at) if at is not None else -1)
-        return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
-
-    monkeypatch.setattr(batching, "evaluate", counting)
+    monkeypatch.setattr(batching, "evaluate", _counting(handed))
     fast = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     monkeypatch.undo()
     assert handed["critical_point_hurwitz_long"] == 4 and handed["_critical_point"] == 1
@@ -335,13 +337,7 @@ def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, na
     rng = np.random.default_rng(17)
     p = R.random_params(name, rng, 400, exclude=(over,))
     handed = {}
-    evaluate = batching.evaluate
-
-    def counting(point_fn, static, values, shape, chunk_size=batching.DEFAULT_CHUNK_SIZE, at=None, **kw):
-        handed[point_fn.__name__] = handed.get(point_fn.__name__, 0) + (len(at) if at is not None else -1)
-        return evaluate(point_fn, static, values, shape, chunk_size, at=at, **kw)
-
-    monkeypatch.setattr(batching, "evaluate", counting)
+    monkeypatch.setattr(batching, "evaluate", _counting(handed))
     fast = sj.critical_result(name, over, lo, hi, **p)
     monkeypatch.undo()
     ref = sj.Options(method="eigenvalues").critical_result(name, over, lo, hi, **p)
