@@ -223,3 +223,15 @@ def test_bench_rejects_sizes_below_its_minimum():
     res = invoke("bench", "--points", "10")
     assert res.exit_code == 2
     assert "--points" in res.output and "1024" in res.output
+
+
+def test_bench_rejects_a_negative_minimum_time(capsys):
+    # the CLI's option and benchmarks/bench.py's, each naming the option and the bound
+    res = invoke("bench", "--min-time", "-1")
+    assert res.exit_code == 2 and "--min-time" in res.output
+    from squealjax import benchmark
+
+    with pytest.raises(SystemExit) as exc:
+        benchmark.main(["--min-time", "-0.5"])
+    assert exc.value.code == 2
+    assert "--min-time must be >= 0 seconds, got -0.5" in capsys.readouterr().err

@@ -100,8 +100,8 @@ per-value scan, whose band is narrower (measured: it decides crossings
 within 1e-6 relative of a scan value, not within 1e-7; 8 of the 10 that 2^20
 random von Wagner points flag, in two samples).
 :meth:`squealjax.Options.critical_result` runs the kappa pass after it,
-and reruns what is still flagged with the reference search on the tiered indicator (~5 ms for a few points, a
-step costing ~30 us however few). The kernel itself never raises.
+and reruns what is still flagged with the reference search on the tiered
+indicator (~5 ms for a few points, a step costing ~30 us however few). The kernel itself never raises.
 """
 
 from __future__ import annotations
@@ -790,8 +790,9 @@ def critical_point_hurwitz_kappa(model, over, scan, log_spacing, rtol, params):
     final bracket (the move per unit of kappa is the one from ``base`` to
     ``base * kappa_hat`` over ``kappa_hat - 1``), and where the estimate
     hardly depends on the axis it is taken at (:data:`KAPPA_SENSITIVITY`:
-    else the pair is too close to another eigenvalue for it). What it cannot vouch for is flagged
-    :data:`FALLBACK_REFERENCE`; it returns no other flag. Three times the
+    else the pair is too close to another eigenvalue for it). What it
+    cannot vouch for is flagged :data:`FALLBACK_REFERENCE`; it returns no
+    other flag. Three times the
     long pass's refinement, on a few points: far less than the reference
     search it replaces.
 
