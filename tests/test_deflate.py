@@ -130,3 +130,42 @@ def test_a_gzip_sweep_deflates_every_chunk_itself_and_stores_what_none_stores(tm
         for name in names:
             assert g[name].compression == "gzip" and g[name].shuffle
             np.testing.assert_array_equal(g[name][...], n[name][...])
+
+
+def test_random_planes_are_stored_and_runs_are_deflated():
+    rng = np.random.default_rng(3)
+    n = 1 << 16
+    assert deflate.incompressible(rng.integers(0, 256, n, dtype=np.uint8))
+    # a flat histogram, but every byte repeated 4 times (a smooth map's middle byte): runs to deflate
+    assert not deflate.incompressible(np.repeat(rng.permutation(256).astype(np.uint8), 4)[np.arange(n) % 1024])
+    # no repeats, but 4 values (2 bits of entropy): Huffman codes halve it
+    assert not deflate.incompressible(((np.arange(n) % 4) * 37).astype(np.uint8))
+    assert not deflate.incompressible(rng.integers(0, 256, deflate.MIN_TESTED_PLANE - 1, dtype=np.uint8))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_deflated_chunks_inflate_to_the_shuffled_block_and_are_no_larger_than_one_stream(dtype):
+    # 64 x 256 values: planes of 16384 bytes, the low ones random, the high ones runs
+    block = _values(dtype, (64, 256), seed=4)
+    rng = np.random.default_rng(5)
+    block[rng.random(64) < 0.3] = block.flat[0]  # some rows of one value: runs in every plane
+    data = deflate.deflated(block)
+    assert zlib.decompress(data) == deflate.shuffled(block)  # zlib's own inflate, header and checksum
+    one = zlib.compressobj(deflate.ZLIB_LEVEL, zlib.DEFLATED, zlib.MAX_WBITS, 8, deflate.ZLIB_STRATEGY)
+    single = one.compress(deflate.shuffled(block)) + one.flush()
+    assert len(data) <= 1.01 * len(single) + 16 * np.dtype(dtype).itemsize
+
+
+def test_stored_planes_read_back_through_hdf5(tmp_path):
+    # chunks of 8192 float64 values: planes long enough to be tested, random low bytes stored
+    shape, chunks = (64, 1024), (8, 1024)
+    values = np.random.default_rng(6).normal(size=shape) * 1e3
+    values[8:16] = np.nan  # a chunk of one value
+    planes = np.frombuffer(deflate.shuffled(values[:8]), dtype=np.uint8).reshape(8, -1)
+    assert sum(map(deflate.incompressible, planes)) >= 4  # the stored path is taken
+    with h5py.File(tmp_path / "s.h5", "w") as f:
+        ds = _dataset(f, "x", "f8", shape, chunks)
+        for offset, data in deflate.encoded_chunks(ds, (0, 0), values):
+            ds.id.write_direct_chunk(offset, data)
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        np.testing.assert_array_equal(f["x"][...], values)

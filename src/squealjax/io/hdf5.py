@@ -64,10 +64,11 @@ class Dataset:
 #: byte shuffle) is read by every HDF5 tool (MATLAB, h5dump, netCDF-C);
 #: h5py's own lzf by h5py and what builds on it (xarray's h5netcdf engine,
 #: pandas) only. The writer deflates gzip datasets' chunks itself, with zlib's
-#: run-length strategy (:mod:`squealjax.io.deflate`): on a 10^6-point critical
-#: map (float64 ``critical``: 8 MB raw) ~49 ms of CPU for 5.0 MB, against ~100
-#: ms for 4.4 MB by HDF5's filter at level 1 (lzf: 4.45 MB, ~46 ms; none: 8
-#: MB). On a machine whose cores all compute, that time comes out of the
+#: run-length strategy, its nearly random byte planes stored
+#: (:mod:`squealjax.io.deflate`): on a 10^6-point critical map (float64
+#: ``critical``: 8 MB raw) 19-26 ms of CPU for 5.0 MB (37-58 ms in one
+#: run-length stream a chunk), against ~100 ms for 4.4 MB by HDF5's filter at
+#: level 1 (lzf: 4.45 MB, ~46 ms; none: 8 MB). On a machine whose cores all compute, that time comes out of the
 #: kernels (the sweep took 1.50-1.78x the kernel alone with HDF5's gzip,
 #: 1.30-1.31x with the writer's, 1.12-1.22x uncompressed).
 COMPRESSION = {
