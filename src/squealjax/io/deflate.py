@@ -24,7 +24,9 @@ after ~6 us a kilobyte of looking for runs that are not there; every other
 plane is run-length deflated, by a compressor of its own (no match reaches
 into another plane). Measured on the benchmark's 10^6-point critical map,
 its ``critical`` dataset's 16 storage chunks, shuffled beforehand: 37-39 ms
-of deflate as one run-length stream a chunk, 16-18 ms so; 5.00 MB either way.
+of deflate as one run-length stream a chunk, 16-18 ms so; 5.00 MB either way
+(and 37-58 against 13-19 ms for the whole of :func:`encoded_chunks`, with
+the cheaper plane test of :func:`incompressible`).
 
 Only whole storage chunks are written this way (a hyperslab that starts on a
 chunk boundary on every axis and ends on one or at the dataset's edge); a
@@ -38,11 +40,12 @@ from __future__ import annotations
 import itertools
 import struct
 import zlib
+from dataclasses import dataclass
 
 import h5py
 import numpy as np
 
-__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "deflated", "direct_deflate", "encoded_chunks", "incompressible", "shuffled"]
+__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "Storage", "deflated", "direct_deflate", "encoded_chunks", "incompressible", "shuffled"]
 
 #: zlib's level and strategy for the chunks encoded here (the level hardly
 #: matters with ``Z_RLE``; 1 as the sweep file's ``gzip`` filter is declared).
@@ -65,6 +68,8 @@ MIN_TESTED_PLANE = 4096
 #: at most 8 minus it): deflating it would save ~2% at most.
 STORED_REPEATS = 0.01
 STORED_ENTROPY = 7.9
+#: The entropy is estimated from about this many of a plane's bytes.
+ENTROPY_SAMPLE = 4096
 
 
 def direct_deflate(ds: h5py.Dataset) -> bool:
@@ -86,12 +91,18 @@ def shuffled(block: np.ndarray) -> bytes:
 
 def incompressible(plane: np.ndarray) -> bool:
     """Whether run-length deflate could save at most ~2% of the 1-D uint8
-    array ``plane`` (see :data:`STORED_REPEATS`): it then is stored."""
+    array ``plane`` (see :data:`STORED_REPEATS`): it then is stored.
+
+    The entropy is that of an evenly spaced sample of :data:`ENTROPY_SAMPLE`
+    to twice as many bytes (counting all of a 64 KB plane costs ~90 us, more
+    than the test saves): an estimate from fewer bytes is biased low (by
+    ~0.05 bits for 4096 uniform ones), so it only ever errs towards deflating."""
     n = plane.size
     if n < MIN_TESTED_PLANE or np.count_nonzero(plane[1:] == plane[:-1]) >= STORED_REPEATS * n:
         return False
-    counts = np.bincount(plane, minlength=256)
-    p = counts[counts > 0] / n
+    sample = plane[:: max(1, n // ENTROPY_SAMPLE)]
+    counts = np.bincount(sample, minlength=256)
+    p = counts[counts > 0] * (1.0 / sample.size)
     return float(-(p * np.log2(p)).sum()) >= STORED_ENTROPY
 
 
@@ -104,11 +115,12 @@ def deflated(block: np.ndarray) -> bytes:
     data = shuffled(block)
     itemsize = np.dtype(block.dtype).itemsize
     planes = np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1)
+    size = planes.shape[1]
     out = [ZLIB_HEADER]
-    for plane in planes:
+    for j, plane in enumerate(planes):
         if incompressible(plane):
-            raw = plane.tobytes()
-            for i in range(0, len(raw), STORED_BLOCK):
+            raw = memoryview(data)[j * size : (j + 1) * size]  # joined below, not copied twice
+            for i in range(0, size, STORED_BLOCK):
                 piece = raw[i : i + STORED_BLOCK]
                 # BFINAL 0 and BTYPE 00 in the first byte (already byte
                 # aligned after the previous plane's flush), then LEN, NLEN
@@ -120,26 +132,41 @@ def deflated(block: np.ndarray) -> bytes:
     return b"".join(out)
 
 
-def encoded_chunks(ds: h5py.Dataset, start: tuple[int, ...], values: np.ndarray):
+@dataclass(frozen=True)
+class Storage:
+    """What :func:`encoded_chunks` needs of a dataset (reading each from
+    h5py costs ~15 us under its lock: a writer keeps this per dataset)."""
+
+    shape: tuple[int, ...]
+    chunks: tuple[int, ...]
+    dtype: np.dtype
+    fill: object
+
+    @classmethod
+    def of(cls, ds: h5py.Dataset) -> Storage:
+        return cls(tuple(ds.shape), tuple(ds.chunks), ds.dtype, ds.fillvalue)
+
+
+def encoded_chunks(ds: h5py.Dataset | Storage, start: tuple[int, ...], values: np.ndarray):
     """The storage chunks of ``ds`` that the hyperslab at ``start`` of
     ``values``' shape covers, encoded: ``[(chunk offset, bytes)]``, or ``None``
     where the hyperslab does not cover whole chunks (then write it through
-    h5py). ``values`` is cast to the dataset's dtype; ``ds`` must satisfy
-    :func:`direct_deflate`."""
-    shape, chunks = ds.shape, ds.chunks
-    values = np.asarray(values, dtype=ds.dtype)
+    h5py). ``values`` is cast to the dataset's dtype; ``ds`` (or the dataset
+    it describes) must satisfy :func:`direct_deflate`."""
+    storage = ds if isinstance(ds, Storage) else Storage.of(ds)
+    shape, chunks, dtype = storage.shape, storage.chunks, storage.dtype
+    values = np.asarray(values, dtype=dtype)
     if values.ndim != len(shape):
         return None
     stop = tuple(a + n for a, n in zip(start, values.shape))
     for a, b, n, c in zip(start, stop, shape, chunks):
         if not (0 <= a < b <= n) or a % c or (b % c and b != n):
             return None
-    fill = ds.fillvalue
     out = []
     for offset in itertools.product(*(range(a, b, c) for a, b, c in zip(start, stop, chunks))):
         block = values[tuple(slice(o - a, min(o + c, b) - a) for o, a, b, c in zip(offset, start, stop, chunks))]
         if block.shape != chunks:  # past the dataset's edge: pad as HDF5 does
-            padded = np.full(chunks, fill, dtype=ds.dtype)
+            padded = np.full(chunks, storage.fill, dtype=dtype)
             padded[tuple(slice(0, n) for n in block.shape)] = block
             block = padded
         out.append((offset, deflated(block)))

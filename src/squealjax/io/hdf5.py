@@ -66,7 +66,7 @@ class Dataset:
 #: pandas) only. The writer deflates gzip datasets' chunks itself, with zlib's
 #: run-length strategy, its nearly random byte planes stored
 #: (:mod:`squealjax.io.deflate`): on a 10^6-point critical map (float64
-#: ``critical``: 8 MB raw) 19-26 ms of CPU for 5.0 MB (37-58 ms in one
+#: ``critical``: 8 MB raw) 13-19 ms of CPU for 5.0 MB (37-58 ms in one
 #: run-length stream a chunk), against ~100 ms for 4.4 MB by HDF5's filter at
 #: level 1 (lzf: 4.45 MB, ~46 ms; none: 8 MB). On a machine whose cores all compute, that time comes out of the
 #: kernels (the sweep took 1.50-1.78x the kernel alone with HDF5's gzip,
@@ -165,7 +165,9 @@ class ResultWriter:
         start = file["_progress/chunk_start"][...]
         stop = file["_progress/chunk_stop"][...]
         self._slices = [tuple(slice(int(a), int(b)) for a, b in zip(s, e)) for s, e in zip(start, stop)]
-        self._direct: dict[str, bool] = {}  # dataset -> its chunks are deflated here (see io.deflate)
+        # dataset path -> (the open dataset, its storage where its chunks are deflated here, see io.deflate)
+        self._datasets: dict[str, tuple[h5py.Dataset, deflate.Storage | None]] = {}
+        self._done = file["_progress/chunk_done"]
 
     # -- opening ----------------------------------------------------------
     @classmethod
@@ -284,7 +286,7 @@ class ResultWriter:
             for name, values in arrays.items():
                 self._write_region(name, sl, values)
             self._file.flush()
-            self._file["_progress/chunk_done"][index] = 1
+            self._done[index] = 1
             self._file.flush()
         except OSError as exc:
             raise ResultFileError(f"cannot write chunk {index} to {self.path}: {exc} (disk full?)") from exc
@@ -294,14 +296,14 @@ class ResultWriter:
         # gzip datasets: whole storage chunks deflated by io.deflate (half the
         # CPU of HDF5's filter, and the GIL released meanwhile); anything else,
         # or a region of partial chunks, through h5py
-        ds = self._file[name]
-        direct = self._direct.get(name)
-        if direct is None:
-            direct = self._direct[name] = deflate.direct_deflate(ds)
-        if direct:
+        if name not in self._datasets:  # opening a dataset costs ~0.2 ms under h5py's lock: once
+            ds = self._file[name]
+            self._datasets[name] = (ds, deflate.Storage.of(ds) if deflate.direct_deflate(ds) else None)
+        ds, storage = self._datasets[name]
+        if storage is not None:
             values = np.asarray(values)
             start = tuple(s.start for s in sl) + (0,) * (values.ndim - len(sl))
-            encoded = deflate.encoded_chunks(ds, start, values)
+            encoded = deflate.encoded_chunks(storage, start, values)
             if encoded is not None:
                 for offset, data in encoded:
                     ds.id.write_direct_chunk(offset, data)
