@@ -19,7 +19,6 @@ in memory, so peak memory is a few chunks whatever the sweep's size.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
