@@ -182,6 +182,9 @@ def test_slow_crossings_get_a_second_pass_with_more_steps(monkeypatch):
         monkeypatch.setattr(batching, "evaluate", _counting(handed))
         two_pass = sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **p)
     finally:
+        # the constants back before the caches go: a kernel traced after this
+        # (the long pass below) and kept for later tests has the real ones
+        monkeypatch.undo()
         batching.clear_caches()
     # the slow points went to the long kernel, and on to the reference search
     # only what it flags (none of the slow crossings: they converge there)
@@ -372,6 +375,48 @@ def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, na
                                              at=at)[0])
     off = np.max(np.abs(unshifted - ref.value[at]) / ref.value[at])
     assert np.max(np.abs(fast.value[at] - ref.value[at]) / ref.value[at]) < 0.1 * off
+
+
+def test_nearly_defective_crossings_go_from_the_kappa_pass_to_the_reference_search(monkeypatch):
+    # Popp's preloaded model has crossings whose pair is close to another
+    # eigenvalue: there kappa_hat (w^2 = c1/c3) reads 17-160 against
+    # LAPACK's 3e4-9e4, so the crossing at base * kappa_hat is not the
+    # reference's. The kappa pass sees it in how much kappa_hat moves with
+    # the axis it is taken at (KAPPA_SENSITIVITY) and hands such points to
+    # the reference search; what it keeps is LAPACK's crossing.
+    name, over, lo, hi = "popp-preload", "mu", 0.0, 2.0
+    p = R.random_params(name, np.random.default_rng(17), 400, exclude=(over,))
+    mdl = model(name)
+    values, shape = mdl.resolve(p, exclude=(over,))
+    search = sj.Search()
+    static = (mdl, over, tuple(float(x) for x in search.scan(lo, hi)), search.is_log(lo, hi), search.rtol)
+    first = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape)[3])
+    at = np.flatnonzero(first == critical_hurwitz.FALLBACK_KAPPA)
+    ref = sj.Options(method="eigenvalues").critical_result(name, over, lo, hi, **p).value[at]
+
+    def kappa_pass():
+        value, _, _, flags = batching.evaluate(critical_hurwitz.critical_point_hurwitz_kappa, static, values,
+                                               shape, at=at)
+        return np.abs(np.asarray(value) - ref) / ref, np.asarray(flags) == critical_hurwitz.FALLBACK_NONE
+
+    error, kept = kappa_pass()
+    # (measured: 95 points to the pass, 57 kept, at most 1.8e-13 from LAPACK)
+    assert kept.sum() > at.size // 3 and (~kept).any()
+    assert error[kept].max() < 1e-11
+    monkeypatch.setattr(critical_hurwitz, "KAPPA_SENSITIVITY", np.inf)  # read when the kernel is traced
+    batching.clear_caches()
+    try:
+        unchecked_error, unchecked_kept = kappa_pass()
+    finally:
+        monkeypatch.undo()
+        batching.clear_caches()
+    # without the check the pass keeps more, and what it then keeps on top
+    # is off by far more than the search's tolerance (measured 5.9e-10 and
+    # 1.5e-9: the API's answer would miss the 1e-9)
+    extra = unchecked_kept & ~kept
+    assert not (kept & ~unchecked_kept).any()
+    assert extra.any() and unchecked_error[extra].max() > 1e-10
+    np.testing.assert_allclose(unchecked_error[kept], error[kept], rtol=0, atol=1e-13)  # flags, not values
 
 
 def test_padding_and_chunking_give_identical_results():
