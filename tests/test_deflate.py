@@ -1,6 +1,7 @@
 """Storage chunks deflated by squealjax.io.deflate read back through HDF5's own
 filter pipeline (the independent reference: h5py decodes them with HDF5's
-shuffle and deflate filters), and match what HDF5 itself stores."""
+shuffle and deflate filters), and match what HDF5 itself stores; so do the
+unfiltered chunks it hands over as they are."""
 
 from __future__ import annotations
 
@@ -69,6 +70,28 @@ def test_the_shuffled_bytes_are_the_ones_hdf5_stores(tmp_path, dtype):
         assert zlib.decompress(ds.id.read_direct_chunk((0, 0))[1]) == deflate.shuffled(block)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_unfiltered_chunks_are_their_values_bytes_and_read_back_through_hdf5(tmp_path, dtype):
+    shape, chunks = (37, 23), (8, 5)
+    values = _values(dtype, (29, 23), seed=7)
+    with h5py.File(tmp_path / "r.h5", "w") as f:
+        fill = np.array(np.nan if np.dtype(dtype).kind in "fc" else -1).astype(dtype)
+        ds = f.create_dataset("x", shape=shape, dtype=dtype, chunks=chunks, fillvalue=fill)
+        storage = deflate.Storage.of(ds)
+        assert not storage.deflate
+        encoded = deflate.encoded_chunks(storage, (8, 0), values)
+        assert len(encoded) == 4 * 5
+        for offset, data in encoded:
+            ds.id.write_direct_chunk(offset, data)
+        # HDF5's own bytes for an edge chunk it writes itself: the same
+        ds[...] = fill
+        ds[8:] = values
+        assert ds.id.read_direct_chunk((32, 20))[1] == dict(encoded)[(32, 20)]
+    with h5py.File(tmp_path / "r.h5", "r") as f:
+        np.testing.assert_array_equal(f["x"][8:], values)
+        np.testing.assert_array_equal(f["x"][:8], np.full((8, 23), fill, dtype=dtype))
+
+
 def test_regions_of_partial_chunks_are_left_to_hdf5(tmp_path):
     with h5py.File(tmp_path / "c.h5", "w") as f:
         ds = _dataset(f, "x", "f8", (20, 13), (8, 5))
@@ -90,7 +113,14 @@ def test_other_pipelines_are_left_to_hdf5(tmp_path, filters):
         chunks = kw.pop("chunks", (8, 5))
         ds = f.create_dataset("x", shape=(20, 13), dtype="f8", chunks=chunks, **kw)
         assert not deflate.direct_deflate(ds)
-        assert not deflate.direct_deflate(f.create_dataset("y", shape=(4,), dtype="f8"))  # contiguous
+        # only the unfiltered one has its chunks written as they are
+        assert deflate.direct_raw(ds) == (not kw)
+        assert (deflate.Storage.direct(ds) is None) == bool(kw)
+        contiguous = f.create_dataset("y", shape=(4,), dtype="f8")
+        assert not deflate.direct_deflate(contiguous) and not deflate.direct_raw(contiguous)
+        assert deflate.Storage.direct(contiguous) is None
+        with pytest.raises(ValueError, match="written by HDF5"):
+            deflate.Storage.of(contiguous)
 
 
 SPEC = """
@@ -110,7 +140,7 @@ hi = 1e4
 """
 
 
-def test_a_gzip_sweep_deflates_every_chunk_itself_and_stores_what_none_stores(tmp_path, monkeypatch):
+def test_a_sweep_encodes_every_chunk_itself_and_gzip_stores_what_none_stores(tmp_path, monkeypatch):
     calls = []
     encode = deflate.encoded_chunks
 
@@ -121,9 +151,10 @@ def test_a_gzip_sweep_deflates_every_chunk_itself_and_stores_what_none_stores(tm
 
     monkeypatch.setattr(deflate, "encoded_chunks", counted)
     run_sweep(parse_spec(SPEC), tmp_path / "gzip.h5")
-    monkeypatch.setattr(deflate, "encoded_chunks", encode)
+    gzip_calls = len(calls)
     run_sweep(parse_spec('compression = "none"\n' + SPEC), tmp_path / "none.h5")
-    assert calls and all(calls)  # every dataset of every chunk (the chunks are aligned)
+    # every dataset of every chunk, in both (the chunks are aligned)
+    assert gzip_calls and len(calls) == 2 * gzip_calls and all(calls)
     with h5py.File(tmp_path / "gzip.h5", "r") as g, h5py.File(tmp_path / "none.h5", "r") as n:
         names = [k for k in n if isinstance(n[k], h5py.Dataset) and n[k].ndim >= 2]
         assert {"critical", "status", "eigenvalues_re"} <= set(names)

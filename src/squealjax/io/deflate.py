@@ -1,4 +1,5 @@
-"""Whole storage chunks of a shuffle + deflate dataset, encoded here instead of by HDF5.
+"""Whole storage chunks of a shuffle + deflate dataset, encoded here instead of by HDF5
+(and of an unfiltered one, handed over as they are).
 
 HDF5's deflate filter calls zlib's ``compress2`` at the dataset's level, whose
 default strategy searches hash chains for repeated strings. A stability map's
@@ -45,7 +46,7 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "Storage", "deflated", "direct_deflate", "encoded_chunks", "incompressible", "shuffled"]
+__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "Storage", "deflated", "direct_deflate", "direct_raw", "encoded_chunks", "incompressible", "shuffled"]
 
 #: zlib's level and strategy for the chunks encoded here (the level hardly
 #: matters with ``Z_RLE``; 1 as the sweep file's ``gzip`` filter is declared).
@@ -72,14 +73,31 @@ STORED_ENTROPY = 7.9
 ENTROPY_SAMPLE = 4096
 
 
+#: The filters of the sweep file's ``gzip``, in HDF5's order.
+DEFLATE_PIPELINE = [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE]
+
+
+def _filters(ds: h5py.Dataset) -> list[int] | None:
+    """The filter pipeline of a chunked dataset of plain values (None otherwise)."""
+    if ds.chunks is None or ds.dtype.hasobject:
+        return None
+    plist = ds.id.get_create_plist()
+    return [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+
+
 def direct_deflate(ds: h5py.Dataset) -> bool:
     """Whether ``ds``'s filter pipeline is exactly shuffle then deflate (the
     sweep file's ``gzip``), so that :func:`encoded_chunks` encodes its chunks."""
-    if ds.chunks is None or ds.dtype.hasobject:
-        return False
-    plist = ds.id.get_create_plist()
-    filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
-    return filters == [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE]
+    return _filters(ds) == DEFLATE_PIPELINE
+
+
+def direct_raw(ds: h5py.Dataset) -> bool:
+    """Whether ``ds`` is chunked without any filter (the sweep file's
+    ``none``): its chunks are then their values' bytes, which
+    :func:`encoded_chunks` hands over as they are (h5py's own write of a
+    region costs ~0.2 ms of selection under its lock, a write of the chunk
+    ~20 us)."""
+    return _filters(ds) == []
 
 
 def shuffled(block: np.ndarray) -> bytes:
@@ -135,16 +153,32 @@ def deflated(block: np.ndarray) -> bytes:
 @dataclass(frozen=True)
 class Storage:
     """What :func:`encoded_chunks` needs of a dataset (reading each from
-    h5py costs ~15 us under its lock: a writer keeps this per dataset)."""
+    h5py costs ~15 us under its lock: a writer keeps this per dataset);
+    ``deflate``: its chunks are shuffled and deflated (:func:`direct_deflate`),
+    else stored as they are (:func:`direct_raw`)."""
 
     shape: tuple[int, ...]
     chunks: tuple[int, ...]
     dtype: np.dtype
     fill: object
+    deflate: bool = True
+
+    @classmethod
+    def direct(cls, ds: h5py.Dataset) -> Storage | None:
+        """``ds``'s storage where its chunks are encoded here (it is
+        :func:`direct_deflate` or :func:`direct_raw`), else None."""
+        filters = _filters(ds)
+        if filters not in (DEFLATE_PIPELINE, []):
+            return None
+        return cls(tuple(ds.shape), tuple(ds.chunks), ds.dtype, ds.fillvalue, filters == DEFLATE_PIPELINE)
 
     @classmethod
     def of(cls, ds: h5py.Dataset) -> Storage:
-        return cls(tuple(ds.shape), tuple(ds.chunks), ds.dtype, ds.fillvalue)
+        """:meth:`direct`, for a dataset that must be one of those."""
+        storage = cls.direct(ds)
+        if storage is None:
+            raise ValueError(f"{ds.name}: chunks of its filter pipeline are written by HDF5, not encoded here")
+        return storage
 
 
 def encoded_chunks(ds: h5py.Dataset | Storage, start: tuple[int, ...], values: np.ndarray):
@@ -152,7 +186,7 @@ def encoded_chunks(ds: h5py.Dataset | Storage, start: tuple[int, ...], values: n
     ``values``' shape covers, encoded: ``[(chunk offset, bytes)]``, or ``None``
     where the hyperslab does not cover whole chunks (then write it through
     h5py). ``values`` is cast to the dataset's dtype; ``ds`` (or the dataset
-    it describes) must satisfy :func:`direct_deflate`."""
+    it describes) must satisfy :func:`direct_deflate` or :func:`direct_raw`."""
     storage = ds if isinstance(ds, Storage) else Storage.of(ds)
     shape, chunks, dtype = storage.shape, storage.chunks, storage.dtype
     values = np.asarray(values, dtype=dtype)
@@ -169,5 +203,5 @@ def encoded_chunks(ds: h5py.Dataset | Storage, start: tuple[int, ...], values: n
             padded = np.full(chunks, storage.fill, dtype=dtype)
             padded[tuple(slice(0, n) for n in block.shape)] = block
             block = padded
-        out.append((offset, deflated(block)))
+        out.append((offset, deflated(block) if storage.deflate else np.ascontiguousarray(block).tobytes()))
     return out

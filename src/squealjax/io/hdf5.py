@@ -294,11 +294,12 @@ class ResultWriter:
 
     def _write_region(self, name: str, sl: tuple[slice, ...], values: np.ndarray) -> None:
         # gzip datasets: whole storage chunks deflated by io.deflate (half the
-        # CPU of HDF5's filter, and the GIL released meanwhile); anything else,
-        # or a region of partial chunks, through h5py
+        # CPU of HDF5's filter, and the GIL released meanwhile), and those of
+        # unfiltered ones written as they are (h5py's selections cost more
+        # than the copy); lzf, or a region of partial chunks, through h5py
         if name not in self._datasets:  # opening a dataset costs ~0.2 ms under h5py's lock: once
             ds = self._file[name]
-            self._datasets[name] = (ds, deflate.Storage.of(ds) if deflate.direct_deflate(ds) else None)
+            self._datasets[name] = (ds, deflate.Storage.direct(ds))
         ds, storage = self._datasets[name]
         if storage is not None:
             values = np.asarray(values)
