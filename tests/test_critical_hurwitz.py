@@ -129,12 +129,24 @@ def _counting(handed):
     return counting
 
 
-def _kernel(name, over, lo, hi, p, search=sj.Search(), kernel=critical_hurwitz.critical_point_hurwitz):
+def _static(name, over, lo, hi, p, search=sj.Search()):
+    """``(static, values, shape)``: a critical kernel's arguments for
+    ``batching.evaluate``, as the API builds them."""
     mdl = model(name)
     values, shape = mdl.resolve(p, exclude=(over,))
     scan = tuple(float(x) for x in search.scan(lo, hi))
-    static = (mdl, over, scan, search.is_log(lo, hi), search.rtol)
+    return (mdl, over, scan, search.is_log(lo, hi), search.rtol), values, shape
+
+
+def _kernel(name, over, lo, hi, p, search=sj.Search(), kernel=critical_hurwitz.critical_point_hurwitz):
+    static, values, shape = _static(name, over, lo, hi, p, search)
     return batching.evaluate(kernel, static, values, shape, 1024)
+
+
+def _kappa_points(static, values, shape):
+    """The flat indices of the points the first pass hands to the kappa pass."""
+    first = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape)[3])
+    return np.flatnonzero(first == critical_hurwitz.FALLBACK_KAPPA)
 
 
 @pytest.mark.parametrize("kernel", [critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3])
@@ -360,12 +372,8 @@ def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, na
     # tolerance's shift, far more than these answers (measured at the worst
     # point: Shin 2.3e-10 against 3.6e-12, Popp 5.4e-8 against 1.4e-12; a check of
     # the second refinement's shift)
-    mdl = model(name)
-    values, shape = mdl.resolve(p, exclude=(over,))
-    search = sj.Search()
-    static = (mdl, over, tuple(float(x) for x in search.scan(lo, hi)), search.is_log(lo, hi), search.rtol)
-    first = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape)[3])
-    at = np.flatnonzero(first == critical_hurwitz.FALLBACK_KAPPA)
+    static, values, shape = _static(name, over, lo, hi, p)
+    at = _kappa_points(static, values, shape)
     flags = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz_kappa, static, values, shape,
                                          at=at)[3])
     # the pass vouches or hands on to the reference search, nothing else
@@ -386,12 +394,8 @@ def test_nearly_defective_crossings_go_from_the_kappa_pass_to_the_reference_sear
     # the reference search; what it keeps is LAPACK's crossing.
     name, over, lo, hi = "popp-preload", "mu", 0.0, 2.0
     p = R.random_params(name, np.random.default_rng(17), 400, exclude=(over,))
-    mdl = model(name)
-    values, shape = mdl.resolve(p, exclude=(over,))
-    search = sj.Search()
-    static = (mdl, over, tuple(float(x) for x in search.scan(lo, hi)), search.is_log(lo, hi), search.rtol)
-    first = np.asarray(batching.evaluate(critical_hurwitz.critical_point_hurwitz, static, values, shape)[3])
-    at = np.flatnonzero(first == critical_hurwitz.FALLBACK_KAPPA)
+    static, values, shape = _static(name, over, lo, hi, p)
+    at = _kappa_points(static, values, shape)
     ref = sj.Options(method="eigenvalues").critical_result(name, over, lo, hi, **p).value[at]
 
     def kappa_pass():
