@@ -46,7 +46,8 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "Storage", "deflated", "direct_deflate", "direct_raw", "encoded_chunks", "incompressible", "shuffled"]
+__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "Storage", "deflated", "direct_deflate", "direct_raw", "encoded_chunks",
+           "incompressible", "shuffled"]
 
 #: zlib's level and strategy for the chunks encoded here (the level hardly
 #: matters with ``Z_RLE``; 1 as the sweep file's ``gzip`` filter is declared).

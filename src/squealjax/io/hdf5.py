@@ -68,9 +68,10 @@ class Dataset:
 #: (:mod:`squealjax.io.deflate`): on a 10^6-point critical map (float64
 #: ``critical``: 8 MB raw) 13-19 ms of CPU for 5.0 MB (37-58 ms in one
 #: run-length stream a chunk), against ~100 ms for 4.4 MB by HDF5's filter at
-#: level 1 (lzf: 4.45 MB, ~46 ms; none: 8 MB). On a machine whose cores all compute, that time comes out of the
-#: kernels (the sweep took 1.50-1.78x the kernel alone with HDF5's gzip,
-#: 1.30-1.31x with the writer's, 1.12-1.22x uncompressed).
+#: level 1 (lzf: 4.45 MB, ~46 ms; none: 8 MB, its chunks written whole by the
+#: writer too). On a machine whose cores all compute, that time comes out of
+#: the kernels (the sweep took 1.50-1.78x the kernel alone with HDF5's gzip,
+#: 1.30-1.31x with the writer's, 1.12-1.22x uncompressed, in session 18).
 COMPRESSION = {
     "gzip": {"compression": "gzip", "compression_opts": 1, "shuffle": True},
     "lzf": {"compression": "lzf", "shuffle": True},
@@ -165,7 +166,7 @@ class ResultWriter:
         start = file["_progress/chunk_start"][...]
         stop = file["_progress/chunk_stop"][...]
         self._slices = [tuple(slice(int(a), int(b)) for a, b in zip(s, e)) for s, e in zip(start, stop)]
-        # dataset path -> (the open dataset, its storage where its chunks are deflated here, see io.deflate)
+        # dataset path -> (the open dataset, its storage where the writer encodes its chunks, see io.deflate)
         self._datasets: dict[str, tuple[h5py.Dataset, deflate.Storage | None]] = {}
         self._done = file["_progress/chunk_done"]
 
