@@ -187,6 +187,19 @@ def test_deflated_chunks_inflate_to_the_shuffled_block_and_are_no_larger_than_on
     assert len(data) <= 1.01 * len(single) + 16 * np.dtype(dtype).itemsize
 
 
+def test_planes_longer_than_a_stored_block_are_split_across_blocks():
+    # a stored deflate block holds at most 65535 bytes: planes of 2 * 65535 + 2
+    # random bytes take three blocks each, and inflate back whole
+    n = 2 * deflate.STORED_BLOCK + 2
+    block = np.random.default_rng(8).normal(size=n)
+    planes = np.frombuffer(deflate.shuffled(block), dtype=np.uint8).reshape(8, -1)
+    assert sum(map(deflate.incompressible, planes)) >= 4
+    data = deflate.deflated(block)
+    assert zlib.decompress(data) == deflate.shuffled(block)
+    # each stored plane: its bytes plus 5 header bytes per block, three blocks
+    assert len(data) >= sum(n + 15 for p in planes if deflate.incompressible(p))
+
+
 def test_stored_planes_read_back_through_hdf5(tmp_path):
     # chunks of 8192 float64 values: planes long enough to be tested, random low bytes stored
     shape, chunks = (64, 1024), (8, 1024)
