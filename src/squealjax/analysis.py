@@ -344,22 +344,16 @@ class Options:
             # defective crossings) are searched again with the tiered indicator.
             fast = (mdl, over, scan, log, self.search.rtol)
             value, status, changes, fallback = self._critical_fast(mdl, over, scan, fast, values, shape, signs)
-            slow = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_STEPS)
-            if slow.size:  # slow crossings: the same kernel with more ITP steps
-                v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_long, fast, values, shape,
-                                                  self.chunk_size, at=slow, spread=True,
-                                                  min_chunk=batching.SLOW_PASS_MIN_CHUNK,
-                                                  size_growth=batching.CHEAP_SIZE_GROWTH)
-                value[slow], status[slow], changes[slow], fallback[slow] = v, st, ch, fb
-            # crossings whose pair is not nearly normal (kappa_hat > 1 + KAPPA_SLACK: about half of
-            # Shin's and all of Popp's): refined again at the reference's boundary, base * kappa_hat
-            skewed = np.flatnonzero(fallback == critical_hurwitz.FALLBACK_KAPPA)
-            if skewed.size:
-                v, st, ch, fb = batching.evaluate(critical_hurwitz.critical_point_hurwitz_kappa, fast, values, shape,
-                                                  self.chunk_size, at=skewed, spread=True,
-                                                  min_chunk=batching.SLOW_PASS_MIN_CHUNK,
-                                                  size_growth=batching.CHEAP_SIZE_GROWTH)
-                value[skewed], status[skewed], changes[skewed], fallback[skewed] = v, st, ch, fb
+            # slow crossings: the same kernel with more ITP steps; then the crossings whose pair is
+            # not nearly normal (kappa_hat > 1 + KAPPA_SLACK: about half of Shin's and all of
+            # Popp's): refined again at the reference's boundary, base * kappa_hat
+            for flag, kernel in critical_hurwitz.LATER_PASSES:
+                again = np.flatnonzero(fallback == flag)
+                if again.size:
+                    v, st, ch, fb = batching.evaluate(kernel, fast, values, shape, self.chunk_size, at=again,
+                                                      spread=True, min_chunk=batching.SLOW_PASS_MIN_CHUNK,
+                                                      size_growth=batching.CHEAP_SIZE_GROWTH)
+                    value[again], status[again], changes[again], fallback[again] = v, st, ch, fb
             redo = np.flatnonzero(fallback != critical_hurwitz.FALLBACK_NONE)
             if redo.size:
                 v, st, ch = batching.evaluate(_critical_point, static, values, shape, self.chunk_size, at=redo,

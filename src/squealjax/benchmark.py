@@ -301,8 +301,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
             at = np.flatnonzero(codes == code)
             if at.size:
                 flags[at] = np.asarray(batching.evaluate(kernel, critical_static(), cvalues, cshape, at=at)[3])
-        for flag, kernel in ((critical_hurwitz.FALLBACK_STEPS, critical_hurwitz.critical_point_hurwitz_long),
-                             (critical_hurwitz.FALLBACK_KAPPA, critical_hurwitz.critical_point_hurwitz_kappa)):
+        for flag, kernel in critical_hurwitz.LATER_PASSES:
             again = np.flatnonzero(flags == flag)
             if again.size:
                 flags[again] = np.asarray(batching.evaluate(kernel, critical_static(), cvalues, cshape, at=again)[3])

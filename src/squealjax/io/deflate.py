@@ -204,5 +204,5 @@ def encoded_chunks(ds: h5py.Dataset | Storage, start: tuple[int, ...], values: n
             padded = np.full(chunks, storage.fill, dtype=dtype)
             padded[tuple(slice(0, n) for n in block.shape)] = block
             block = padded
-        out.append((offset, deflated(block) if storage.deflate else np.ascontiguousarray(block).tobytes()))
+        out.append((offset, deflated(block) if storage.deflate else block.tobytes()))
     return out

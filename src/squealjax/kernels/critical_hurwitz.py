@@ -200,7 +200,7 @@ BOUND_LOOSENESS = 32.0
 __all__ = [
     "FALLBACK_KAPPA", "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK",
     "ITP_STEPS", "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_SENSITIVITY", "KAPPA_SHIFT_LIMIT", "KAPPA_SLACK",
-    "LONG_ITP_STEPS", "NOISE_LEVEL",
+    "LATER_PASSES", "LONG_ITP_STEPS", "NOISE_LEVEL",
     "SCAN_KERNELS", "SIGN_CHANGES", "SIGN_STABLE", "SIGN_UNKNOWN", "SIGN_UNSTABLE",
     "bound_group", "constant_sign", "critical_point_hurwitz", "critical_point_hurwitz_h3",
     "critical_point_hurwitz_kappa", "critical_point_hurwitz_long",
@@ -898,3 +898,7 @@ def constant_sign(model, over, scan, params):
 
 #: The scan kernel for each :func:`constant_sign` code that needs a scan.
 SCAN_KERNELS = {SIGN_UNKNOWN: critical_point_hurwitz, SIGN_CHANGES: critical_point_hurwitz_h3}
+#: The later passes, in the order they run: each on the points still
+#: flagged with its flag (the long pass may flag a crossing for the kappa
+#: pass); what is flagged after them goes to the reference search.
+LATER_PASSES = ((FALLBACK_STEPS, critical_point_hurwitz_long), (FALLBACK_KAPPA, critical_point_hurwitz_kappa))
