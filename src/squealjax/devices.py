@@ -36,9 +36,16 @@ from squealjax.errors import SquealjaxError
 
 #: Environment variable: number of CPU devices to ask JAX for.
 ENV = "SQUEALJAX_CPU_DEVICES"
-#: Chunks in flight per device: one running, one being prepared and
-#: dispatched (more measured no faster and holds more memory).
-IN_FLIGHT_PER_DEVICE = 2
+#: Chunks in flight per device: one running and three queued behind it, so
+#: that a device still has work while the calling thread, which shares the
+#: cores with the devices' threads, waits for another device's chunk or is
+#: descheduled. Measured on 2^20 von Wagner points, 2 cores, 2 and 4
+#: alternating in one process (best / median of 36-72 calls): is_stable 11.7 /
+#: 16.7 -> 10.0 / 15.8 ms, eigenvalues 66 / 90 -> 52 / 74 ms, critical 106 /
+#: 127 -> 99 / 130 ms; the 10^6-point critical sweep with gzip (10 calls) 242 / 257 ->
+#: 221 / 242 ms. Two were as fast when each chunk took longer (e5ec784).
+#: Each chunk in flight holds its outputs (eigenvalues: 4 MB a 65536 points).
+IN_FLIGHT_PER_DEVICE = 4
 
 __all__ = [
     "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "VECTOR_WIDTH_OPTION", "WIDE_VECTOR_BITS", "compiler_options",

@@ -89,7 +89,8 @@ def padded_size(spec: SweepSpec) -> int:
 #: at least this many points (smaller calls are dominated by their overhead).
 MIN_DEVICE_CHUNK = 1024
 #: Kernel calls are at most this many points, so a group of chunks (see
-#: :data:`GROUP_POINTS`) is several calls, two in flight per device.
+#: :data:`GROUP_POINTS`) is several calls, several in flight per device
+#: (:data:`squealjax.devices.IN_FLIGHT_PER_DEVICE`).
 MAX_KERNEL_CHUNK = 32768
 #: Consecutive chunks are computed together, up to this many points (and
 #: :data:`MAX_GROUP` chunks) a call: each call ends by waiting for its last
