@@ -478,6 +478,24 @@ def test_points_at_indices_are_gathered_chunk_by_chunk():
     assert untouched.sum() == 1000 - np.unique(at % 1000).size and np.all(full[untouched] == -7.0)
     with pytest.raises(ValueError, match="needs at="):
         batching.evaluate(kernel, (2.0,), values, (40, 25), 64, into=full)
+    # a callable into=: called once, when the first chunk is done (so after
+    # the first chunks were started), and what it returns is written and returned
+    started, calls = [], []
+    dispatch = batching.dispatch_chunk
+
+    def counting_dispatch(*a, **kw):
+        started.append(1)
+        return dispatch(*a, **kw)
+
+    def make():
+        calls.append(len(started))
+        return np.full(1000, -7.0)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(batching, "dispatch_chunk", counting_dispatch)
+        made = batching.evaluate(kernel, (2.0,), values, (40, 25), 64, at=at, into=make)
+    assert len(calls) == 1 and calls[0] >= 1
+    np.testing.assert_array_equal(made, full)
 
 
 def test_default_device_count_is_capped_by_cores_quota_and_maximum(monkeypatch):

@@ -392,19 +392,28 @@ class Options:
                 out = batching.evaluate(kernel, fast, *args, spread=True, size_growth=batching.CHEAP_SIZE_GROWTH)
                 # evaluate's outputs are fresh arrays of this call (no copy: ~14 MB for 2^20 points)
                 return tuple(np.asarray(x).reshape(-1) for x in out)
-        # branch-free (np.where on these codes, random-looking, mispredicts:
-        # ~15 ms a 2^20 points on the calling thread, against ~4 ms)
-        unstable = (sign == critical_hurwitz.SIGN_UNSTABLE).view(np.int8)
-        value = np.array([np.nan, float(scan[0])]).take(unstable)
-        status = np.int8(Status.STABLE) + np.int8(Status.UNSTABLE_AT_LO - Status.STABLE) * unstable
-        changes = np.zeros(n, np.int32)
-        fallback = np.full(n, critical_hurwitz.FALLBACK_NONE, np.int8)
+        outputs = []
+
+        def answers():
+            """The answers of the points the pre-pass decided, the outputs the
+            scans write into: built once, while the first scan's chunks run."""
+            if not outputs:
+                # branch-free (np.where on these codes, random-looking, mispredicts:
+                # ~15 ms a 2^20 points on the calling thread, against ~4 ms)
+                unstable = (sign == critical_hurwitz.SIGN_UNSTABLE).view(np.int8)
+                value = np.array([np.nan, float(scan[0])]).take(unstable)
+                status = np.int8(Status.STABLE) + np.int8(Status.UNSTABLE_AT_LO - Status.STABLE) * unstable
+                changes = np.zeros(n, np.int32)
+                fallback = np.full(n, critical_hurwitz.FALLBACK_NONE, np.int8)
+                outputs.extend((value, status, changes, fallback))
+            return tuple(outputs)
+
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
             rest = np.flatnonzero(sign == code)
             if rest.size:
                 batching.evaluate(kernel, fast, *args, at=rest, spread=True, size_growth=batching.CHEAP_SIZE_GROWTH,
-                                  into=(value, status, changes, fallback))
-        return value, status, changes, fallback
+                                  into=answers)
+        return answers()
 
     def critical(self, model: str | Model, over: str, lo: float, hi: float, /, **params) -> np.ndarray:
         """float64 array of critical values: NaN where stable on ``[lo, hi]``,

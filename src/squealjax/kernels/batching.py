@@ -336,9 +336,15 @@ class _Scattered:
     def __init__(self, into, at: np.ndarray):
         self.into, self.at = into, at
 
+    def arrays(self):
+        """The caller's arrays (a callable ``into`` called now, once)."""
+        if callable(self.into):
+            self.into = self.into()
+        return self.into
+
     def put(self, start: int, piece) -> None:
         idx = self.at[start : start + jax.tree_util.tree_leaves(piece)[0].shape[0]]
-        jax.tree_util.tree_map(lambda full, a: full.__setitem__(idx, a), self.into, piece)
+        jax.tree_util.tree_map(lambda full, a: full.__setitem__(idx, a), self.arrays(), piece)
 
 
 class _Layout:
@@ -557,13 +563,18 @@ def evaluate(
             are written into them at ``at`` as the chunk finishes, instead of
             into arrays of ``len(at)`` points that the caller would then
             scatter (for half of 2^20 points: the allocation and one more
-            pass over four outputs, on the calling thread).
+            pass over four outputs, on the calling thread). A callable
+            ``into`` is called once for them, when the first chunk has
+            finished (or at the end, where none ran): the caller's
+            allocating and filling them (page faults included: ~4 ms of
+            four outputs of 2^20 points) then overlaps the chunks in flight
+            instead of keeping the devices idle before the first.
 
     Returns:
         The kernel's outputs as numpy arrays of shape ``shape + per-point
         shape``, or ``(len(at),) + per-point shape`` with ``at``: fresh,
         writable arrays of this call (a caller may write into them); with
-        ``into``, ``into`` itself.
+        ``into``, ``into`` itself (or what the callable returned).
     """
     layout = _Layout(params, shape, at)
     if into is not None and layout.at is None:
@@ -577,7 +588,7 @@ def evaluate(
         _start_chunks(pipeline, layout.kernels(point_fn, static, pipeline.devices, looped), layout, size, results.put)
         pipeline.settle()
     if into is not None:
-        return into
+        return results.arrays()
     return jax.tree_util.tree_map(lambda a: a.reshape(layout.shape + a.shape[1:]), results.arrays)
 
 
