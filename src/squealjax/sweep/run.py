@@ -101,12 +101,17 @@ MAX_KERNEL_CHUNK = 32768
 #: 131072 points a call, 1.14-1.15x with 262144, 1.15x with 524288; gzip
 #: 1.50-1.57x for all three, its compression competing with the kernel for
 #: the two cores; 1.30x since the writer deflates the chunks itself, see
-#: squealjax.io.deflate). Calls of 262144 points take what one call of 2^20
-#: does (0.256 against 0.259 s, best of 5). The chunks stay the file's units
-#: (written, marked done and resumed one by one); results do not depend on
-#: the grouping.
-GROUP_POINTS = 262144
-MAX_GROUP = 4
+#: squealjax.io.deflate). Calls of 262144 points took what one call of 2^20
+#: did (0.256 against 0.259 s, best of 5). Since chunks are four in flight
+#: per device (session 27), 524288 points a call measured faster than 262144
+#: (two runs of 8-14 alternating rounds, medians: gzip 257 -> 221 and 279 ->
+#: 245 ms, uncompressed 228 -> 204 and 242 -> 219 ms; the whole map in one
+#: call, 2^20, slower again: its writes all come after the last kernel). A
+#: group in memory is ~100-200 bytes a point with every output, two of them
+#: at once. The chunks stay the file's units (written, marked done and
+#: resumed one by one); results do not depend on the grouping.
+GROUP_POINTS = 524288
+MAX_GROUP = 8
 
 
 def kernel_chunk_size(size: int) -> int:
