@@ -392,21 +392,17 @@ class Options:
                 out = batching.evaluate(kernel, fast, *args, spread=True, size_growth=batching.CHEAP_SIZE_GROWTH)
                 # evaluate's outputs are fresh arrays of this call (no copy: ~14 MB for 2^20 points)
                 return tuple(np.asarray(x).reshape(-1) for x in out)
-        outputs = []
 
+        @functools.cache
         def answers():
             """The answers of the points the pre-pass decided, the outputs the
             scans write into: built once, while the first scan's chunks run."""
-            if not outputs:
-                # branch-free (np.where on these codes, random-looking, mispredicts:
-                # ~15 ms a 2^20 points on the calling thread, against ~4 ms)
-                unstable = (sign == critical_hurwitz.SIGN_UNSTABLE).view(np.int8)
-                value = np.array([np.nan, float(scan[0])]).take(unstable)
-                status = np.int8(Status.STABLE) + np.int8(Status.UNSTABLE_AT_LO - Status.STABLE) * unstable
-                changes = np.zeros(n, np.int32)
-                fallback = np.full(n, critical_hurwitz.FALLBACK_NONE, np.int8)
-                outputs.extend((value, status, changes, fallback))
-            return tuple(outputs)
+            # branch-free (np.where on these codes, random-looking, mispredicts:
+            # ~15 ms a 2^20 points on the calling thread, against ~4 ms)
+            unstable = (sign == critical_hurwitz.SIGN_UNSTABLE).view(np.int8)
+            value = np.array([np.nan, float(scan[0])]).take(unstable)
+            status = np.int8(Status.STABLE) + np.int8(Status.UNSTABLE_AT_LO - Status.STABLE) * unstable
+            return value, status, np.zeros(n, np.int32), np.full(n, critical_hurwitz.FALLBACK_NONE, np.int8)
 
         for code, kernel in critical_hurwitz.SCAN_KERNELS.items():
             rest = np.flatnonzero(sign == code)

@@ -565,7 +565,7 @@ def evaluate(
             scatter (for half of 2^20 points: the allocation and one more
             pass over four outputs, on the calling thread). A callable
             ``into`` is called once for them, when the first chunk has
-            finished (or at the end, where none ran): the caller's
+            finished: the caller's
             allocating and filling them (page faults included: ~4 ms of
             four outputs of 2^20 points) then overlaps the chunks in flight
             instead of keeping the devices idle before the first.
