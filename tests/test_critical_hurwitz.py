@@ -360,13 +360,14 @@ def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, na
     np.testing.assert_array_equal(fast.changes, ref.changes)
     crossing = fast.status == sj.Status.CROSSING
     np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
-    # the pass ran on a good share of the crossings and vouched for most of
-    # what it got: the reference search took less than half of them
-    # (measured on 400 points: Shin 96 to the kappa pass, 9 to the
-    # reference search; Popp 138 and 53)
+    # the pass ran on a good share of the crossings and vouched for nearly
+    # all it got, the values its two-shift scan leaves undecided next to the
+    # crossing included (critical_hurwitz.ZONE_MAX): measured on these 400
+    # points, Shin 188 to the kappa pass and 0 to the reference search, Popp
+    # 124 and 15 (15 and 51 before those values were decided)
     skewed = handed.get("critical_point_hurwitz_kappa", 0)
     assert skewed > crossing.sum() // 4
-    assert handed.get("_critical_point", 0) < skewed // 2
+    assert handed.get("_critical_point", 0) < skewed // 6
     # and it is the shifted boundary that matches: the same points refined at
     # base itself (the long pass) are off by (kappa - 1) times the
     # tolerance's shift, far more than these answers (measured at the worst
@@ -383,6 +384,38 @@ def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, na
                                              at=at)[0])
     off = np.max(np.abs(unshifted - ref.value[at]) / ref.value[at])
     assert np.max(np.abs(fast.value[at] - ref.value[at]) / ref.value[at]) < 0.1 * off
+
+
+def _resolved(first, changes, run, zone, size=10):
+    """:func:`critical_hurwitz._resolved_zone` on one point's scan results, as ints."""
+    scan = jnp.linspace(1.0, 2.0, size)
+    with jax.enable_x64(True):
+        out = critical_hurwitz._resolved_zone(None, "x", {}, scan, jnp.int32(first), jnp.int32(changes),
+                                              jnp.array(False), jnp.int32(run), jnp.int32(zone))
+    return tuple(int(v) for v in out)
+
+
+def test_the_kappa_pass_moves_the_first_unstable_value_to_its_zone(monkeypatch):
+    # The kappa pass's scan leaves the values between "stable at base" and
+    # "unstable at base * KAPPA_CAP" undecided; the run of them just before
+    # the first unstable value (the zone) is decided after the scan. Where
+    # each zone value is proven unstable (stubbed here), the zone's first is
+    # the first unstable value, and the stability change the scan counted
+    # after the zone moves to its start: (first, changes, band) out.
+    monkeypatch.setattr(critical_hurwitz, "_zone_unstable", lambda model, over, params, x: jnp.array(True))
+    assert _resolved(5, 1, 0, 2) == (3, 1, 0)  # zone of 2 before value 5
+    assert _resolved(2, 1, 0, 2) == (0, 0, 0)  # zone at the first value: unstable at lo, no change
+    assert _resolved(2, 3, 0, 2) == (0, 2, 0)  # ... and the later changes stay
+    assert _resolved(-1, 0, 3, 0) == (7, 1, 0)  # zone ending the scan: a crossing at its start
+    assert _resolved(-1, 0, 6, 0, size=6) == (0, 0, 0)  # every value in the zone: unstable at lo
+    assert _resolved(4, 1, 0, 0) == (4, 1, 0)  # no zone: as scanned
+    assert _resolved(-1, 0, 0, 0) == (-1, 0, 0)
+    zmax = critical_hurwitz.ZONE_MAX
+    assert _resolved(zmax + 3, 1, 0, zmax + 1, size=zmax + 8) == (zmax + 3, 1, 1)  # too long a zone: reference
+    # a zone value the test cannot prove unstable: the reference search decides
+    monkeypatch.setattr(critical_hurwitz, "_zone_unstable", lambda model, over, params, x: x < 1.4)
+    assert _resolved(5, 1, 0, 2) == (5, 1, 1)  # values 3, 4 are 1.33, 1.44
+    assert _resolved(4, 1, 0, 2) == (2, 1, 0)  # values 2, 3 are 1.22, 1.33
 
 
 def test_nearly_defective_crossings_go_from_the_kappa_pass_to_the_reference_search(monkeypatch):

@@ -91,7 +91,9 @@ crossing vouched for in every way but ``kappa_hat``, up to
 :data:`KAPPA_SHIFT_LIMIT`, is refined again at the reference's own boundary
 ``base * kappa_hat`` (:func:`critical_point_hurwitz_kappa`, flag
 :data:`FALLBACK_KAPPA`; about half of Shin's random crossings and all of
-Popp's, which the reference search took before). Slow
+Popp's, which the reference search took before; the scan values next to
+such a crossing whose growth rate lies between ``base`` and ``base *
+KAPPA_CAP`` are decided with their own ``kappa_hat``, see :data:`ZONE_MAX`). Slow
 crossings and, after a Laurent scan, crossings next to a scan value (the
 value in the band, or a bracket end on which the one shift and the
 refinement's per-value base disagree) are first rerun by
@@ -200,7 +202,7 @@ BOUND_LOOSENESS = 32.0
 __all__ = [
     "FALLBACK_KAPPA", "FALLBACK_NONE", "FALLBACK_REFERENCE", "FALLBACK_STEPS", "ITP_KAPPA1", "ITP_POWER", "ITP_SLACK",
     "ITP_STEPS", "BOUND_GROUP_MAX", "BOUND_LOOSENESS", "KAPPA_SENSITIVITY", "KAPPA_SHIFT_LIMIT", "KAPPA_SLACK",
-    "LATER_PASSES", "LONG_ITP_STEPS", "NOISE_LEVEL",
+    "LATER_PASSES", "LONG_ITP_STEPS", "NOISE_LEVEL", "ZONE_MAX",
     "SCAN_KERNELS", "SIGN_CHANGES", "SIGN_STABLE", "SIGN_UNKNOWN", "SIGN_UNSTABLE",
     "bound_group", "constant_sign", "critical_point_hurwitz", "critical_point_hurwitz_h3",
     "critical_point_hurwitz_kappa", "critical_point_hurwitz_long",
@@ -578,6 +580,68 @@ def _closed_bracket(model, over, params, h3, a, b, half_width):
     return lo, hi, ordered
 
 
+#: The kappa pass's scan (:func:`_classify_two_shifts`) leaves undecided
+#: the values whose growth rate lies between ``base`` and ``base *
+#: KAPPA_CAP`` (a factor 6.7e7). At a crossing that is one to a few values
+#: (the "zone") between the last stable value and the first one proven
+#: unstable; they were what sent the pass's points to the reference search
+#: (2344 of the 2348 it declined of 16384 random Popp points, all 1636 of
+#: Shin's). A zone of at most ZONE_MAX values is decided after the scan,
+#: each value by the reference's rule (:func:`_zone_unstable`); a longer
+#: zone, or a zone value not proven unstable, still goes to the reference.
+ZONE_MAX = 8
+#: Bits of the scan state's zone fields (run lengths saturate at 2^RUN_BITS - 1 > ZONE_MAX).
+RUN_BITS = 4
+
+
+def _zone_unstable(model, over, params, x):
+    """Whether the reference calls scan value ``x`` unstable, proven: the
+    shifted test finds ``max Re(lambda) > base * kappa_hat * (1 +
+    KAPPA_MARGIN)``, with ``kappa_hat`` the top pair's condition number
+    estimated on the axis ``base * kappa_hat`` itself (exact for a pair on
+    it), trusted where it differs from the estimate on the axis ``base`` by
+    at most :data:`KAPPA_SENSITIVITY` (as the kappa pass trusts its
+    crossing's) and is at most :data:`KAPPA_SHIFT_LIMIT`. The top pair's
+    real part then exceeds ``base * kappa`` of its own condition number,
+    the reference's tolerance. Never proves "stable": a value the test
+    cannot call unstable so stays with the reference search."""
+    kappa_base = _kappa_hat(model, over, params, x)
+    kappa = _kappa_hat(model, over, params, x, kappa_base)
+    _, a, sums, base, _ = _node(model, over, params, x)
+    _, _, unstable = quartic._shifted_hurwitz(a, sums, base * kappa * (1.0 + quartic.KAPPA_MARGIN))
+    trusted = (jnp.abs(kappa - kappa_base) <= KAPPA_SENSITIVITY * kappa_base) & (kappa <= KAPPA_SHIFT_LIMIT)
+    return unstable & trusted
+
+
+def _resolved_zone(model, over, params, scan, first, changes, band, run, zone):
+    """The kappa pass's scan results with its zone decided (see
+    :data:`ZONE_MAX`): ``(first, changes, band)``. The zone is the run of
+    undecided values just before the first unstable one (``zone`` values),
+    or, where no value was proven unstable, the run at the scan's end
+    (``run``); the value before it, if any, is proven stable (``max
+    Re(lambda) < base``, below every eigenvalue's tolerance). Where every
+    zone value is proven unstable, the first unstable value is the zone's
+    first and the scan's band flag stands for the values outside it only;
+    the stability changes are the same (one change, moved to the zone's
+    start), one more where the zone ended the scan. Anywhere else the band
+    flag is raised, for the reference search."""
+    size = scan.shape[0]
+    hit = first >= 0
+    zone = jnp.where(hit, zone, run)
+    start = jnp.where(hit, first, size) - zone
+    proven = jnp.array(True)
+    for t in range(ZONE_MAX):
+        x = scan[jnp.clip(start + t, 0, size - 1)]
+        proven = proven & ((t >= zone) | _zone_unstable(model, over, params, x))
+    resolved = (zone > 0) & (zone <= ZONE_MAX) & proven
+    first = jnp.where(resolved, start, first)
+    # the scan counted a change at the first unstable value, after the zone; the
+    # reference counts it at the zone's start, not at all if that is the first value
+    moved_change = (resolved & ~hit & (start > 0)).astype(changes.dtype) - (resolved & hit & (start == 0)).astype(
+        changes.dtype)
+    return first, changes + moved_change, band | ((zone > 0) & ~resolved)
+
+
 def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=None, hurwitz_scan=False,
                            general_scan=False, kappa_shift=False):
     """Critical value of ``over`` at one point of a two-DOF model.
@@ -649,19 +713,44 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         def classify(i):
             return (_classify_two_shifts if kappa_shift else _classify)(model, over, params, scan[i])
 
-    def unpack(state):  # (first unstable index + 1, changes, previous flag, band flag)
-        return (state & ((1 << bits) - 1), (state >> bits) & ((1 << bits) - 1),
-                ((state >> (2 * bits)) & 1) == 1, ((state >> (2 * bits + 1)) & 1) == 1)
+    # With kappa_shift, two more fields of RUN_BITS each: the length of the
+    # run of band values that ends at the current value, and that run's
+    # length where the first unstable value came (the transition zone
+    # resolved after the scan, see _zone_unstable); the band flag then marks
+    # only band values outside that zone.
+    run_at, zone_at = 2 * bits + 2, 2 * bits + 2 + RUN_BITS
+    run_mask = (1 << RUN_BITS) - 1
 
-    def pack(first1, changes, previous, band):
-        return first1 | (changes << bits) | (previous.astype(jnp.int64) << (2 * bits)) | (
+    def unpack(state):  # (first unstable index + 1, changes, previous flag, band flag[, run, zone])
+        fields = (state & ((1 << bits) - 1), (state >> bits) & ((1 << bits) - 1),
+                  ((state >> (2 * bits)) & 1) == 1, ((state >> (2 * bits + 1)) & 1) == 1)
+        if kappa_shift:
+            fields += ((state >> run_at) & run_mask, (state >> zone_at) & run_mask)
+        return fields
+
+    def pack(first1, changes, previous, band, *zone_fields):
+        state = first1 | (changes << bits) | (previous.astype(jnp.int64) << (2 * bits)) | (
             band.astype(jnp.int64) << (2 * bits + 1))
+        if kappa_shift:
+            run, zone = zone_fields
+            state = state | (run << run_at) | (zone << zone_at)
+        return state
 
     def update(i, fields, stable, unstable):
-        first1, changes, previous, band = fields
-        first1 = jnp.where((first1 == 0) & unstable, i + 1, first1)
+        first1, changes, previous, band = fields[:4]
+        before = first1 == 0
+        first1 = jnp.where(before & unstable, i + 1, first1)
         changes = changes + ((i > 0) & (unstable != previous)).astype(jnp.int64)
-        return first1, changes, unstable, band | ~(stable | unstable)
+        undecided = ~(stable | unstable)
+        if not kappa_shift:
+            return first1, changes, unstable, band | undecided
+        run, zone = fields[4:]
+        zone = jnp.where(before & unstable, run, zone)
+        # band values after the first unstable one, or a run of them that a
+        # stable value ends: outside the zone
+        band = band | (undecided & ~before) | (before & stable & (run > 0))
+        run = jnp.where(undecided, jnp.minimum(run + 1, run_mask), 0)
+        return first1, changes, unstable, band, run, zone
 
     def advance(i, state, stable, unstable):
         return pack(*update(i, unpack(state), stable, unstable))
@@ -691,6 +780,10 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     first = (state & ((1 << bits) - 1)).astype(jnp.int32) - 1
     changes = ((state >> bits) & ((1 << bits) - 1)).astype(jnp.int32)
     band = ((state >> (2 * bits + 1)) & 1) == 1
+    if kappa_shift:
+        first, changes, band = _resolved_zone(model, over, params, scan, first, changes, band,
+                                              ((state >> run_at) & run_mask).astype(jnp.int32),
+                                              ((state >> zone_at) & run_mask).astype(jnp.int32))
     status = jnp.where(first == 0, Status.UNSTABLE_AT_LO, jnp.where(first > 0, Status.CROSSING, Status.STABLE))
     status = status.astype(jnp.int8)
     crossing = status == Status.CROSSING
@@ -781,7 +874,9 @@ def critical_point_hurwitz_kappa(model, over, scan, log_spacing, rtol, params):
     boundary ``max Re(lambda) = base * kappa`` is too far from the fast
     kernels' ``max Re(lambda) = base`` (up to ``(kappa - 1)`` times 1e-7
     relative). Its scan decides each value by the reference's rule for any
-    ``kappa`` (:func:`_classify_two_shifts`); its refinement finds the
+    ``kappa`` (:func:`_classify_two_shifts`), and the few values next to the
+    crossing that this leaves undecided by the same rule with the value's
+    own ``kappa_hat`` (:data:`ZONE_MAX`, :func:`_zone_unstable`); its refinement finds the
     crossing at ``base`` (ITP, :data:`LONG_ITP_STEPS`), takes ``kappa_hat``
     there and finds the crossing again at ``base * kappa_hat`` from the
     same scan bracket, vouched for where ``kappa_hat`` at the new crossing
