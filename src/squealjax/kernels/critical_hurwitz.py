@@ -629,10 +629,12 @@ def _resolved_zone(model, over, params, scan, first, changes, band, run, zone):
     hit = first >= 0
     zone = jnp.where(hit, zone, run)
     start = jnp.where(hit, first, size) - zone
-    proven = jnp.array(True)
-    for t in range(ZONE_MAX):
+    def check(t, proven):
         x = scan[jnp.clip(start + t, 0, size - 1)]
-        proven = proven & ((t >= zone) | _zone_unstable(model, over, params, x))
+        return proven & ((t >= zone) | _zone_unstable(model, over, params, x))
+
+    # a loop, not ZONE_MAX copies of the test: the same work, half the kappa pass's compile
+    proven = jax.lax.fori_loop(0, ZONE_MAX, check, jnp.array(True))
     resolved = (zone > 0) & (zone <= ZONE_MAX) & proven
     first = jnp.where(resolved, start, first)
     # the scan counted a change at the first unstable value, after the zone; the
