@@ -386,6 +386,30 @@ def test_skewed_crossings_are_refined_at_the_references_boundary(monkeypatch, na
     assert np.max(np.abs(fast.value[at] - ref.value[at]) / ref.value[at]) < 0.1 * off
 
 
+def test_lo_just_below_a_skewed_crossing_is_not_called_unstable_at_lo():
+    # The scan decides lo at base, the reference at base * kappa: with lo
+    # just below a crossing whose pair has kappa_hat ~1e2 (closer than the
+    # shift from base to base * kappa moves it), lo is unstable at base but
+    # not at the reference's tolerance. Such a point must not read
+    # UNSTABLE_AT_LO (measured before the kernel checked kappa_hat at lo: 1e-12
+    # to 1e-9 relative below this crossing read UNSTABLE_AT_LO, LAPACK's
+    # search a crossing); the kappa pass decides lo by the reference's rule.
+    from squealjax.benchmark import spread_points
+
+    name, over = "popp", "mu"
+    p = spread_points(name, over, 64, seed=4)  # defaults times factors in [1/2, 2]: the benchmark's Popp points
+    ref = sj.Options(method="eigenvalues").critical_result(name, over, 0.0, 2.0, **p)
+    i = int(np.flatnonzero(ref.status == sj.Status.CROSSING)[0])
+    lo = float(ref.value[i]) * (1.0 - 1e-10)
+    fast = sj.critical_result(name, over, lo, 2.0, **p)
+    ref = sj.Options(method="eigenvalues").critical_result(name, over, lo, 2.0, **p)
+    assert ref.status[i] == sj.Status.CROSSING
+    np.testing.assert_array_equal(fast.status, ref.status)
+    np.testing.assert_array_equal(fast.changes, ref.changes)
+    crossing = fast.status == sj.Status.CROSSING
+    np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
+
+
 def _resolved(first, changes, run, zone, size=10):
     """:func:`critical_hurwitz._resolved_zone` on one point's scan results, as ints."""
     scan = jnp.linspace(1.0, 2.0, size)

@@ -807,7 +807,14 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
     else:
         a, b, ordered, converged = _itp(model, over, params, a, b, half_width, crossing,
                                         ITP_STEPS if steps is None else steps)
-    kappa = _kappa_hat(model, over, params, b)
+    # Unstable at lo: the scan decided it at base, the reference decides at
+    # base * kappa; with kappa_hat > 1 + KAPPA_SLACK at lo (lo just below a
+    # skewed crossing, within what the shift moves it) the two may differ, so
+    # such a point takes the kappa pass, whose two-shift scan decides lo by
+    # the reference's rule. Its kappa_hat is taken at lo instead of at the
+    # dummy bracket a point without a crossing refines: no more work.
+    at_lo = status == Status.UNSTABLE_AT_LO
+    kappa = _kappa_hat(model, over, params, b if kappa_shift else jnp.where(at_lo, x0, b))
     if kappa_shift:
         # the reference's boundary max Re(lambda) = base * kappa, with kappa
         # that of the crossing pair where max Re(lambda) = base. Raising the
@@ -838,9 +845,11 @@ def critical_point_hurwitz(model, over, scan, log_spacing, rtol, params, steps=N
         vouched = ~band & (~crossing | (ordered & converged & jnp.isfinite(value)))
         fallback = jnp.where(vouched, FALLBACK_NONE, FALLBACK_REFERENCE)
         return value, status, changes, fallback.astype(jnp.int8)
-    vouched = ~band & (~crossing | (ordered & (kappa <= 1.0 + KAPPA_SLACK) & jnp.isfinite(value)))
-    # a crossing vouched for but for kappa_hat: refined again at base * kappa_hat
-    kappa_only = ~band & crossing & ordered & jnp.isfinite(value) & (kappa <= KAPPA_SHIFT_LIMIT) & ~vouched
+    nearly_normal = kappa <= 1.0 + KAPPA_SLACK
+    vouched = ~band & ((~crossing & (~at_lo | nearly_normal)) | (ordered & nearly_normal & jnp.isfinite(value)))
+    # a crossing vouched for but for kappa_hat, or unstable at lo with it:
+    # refined again at base * kappa_hat, or lo decided, by the kappa pass
+    kappa_only = ~band & (at_lo | (crossing & ordered & jnp.isfinite(value))) & (kappa <= KAPPA_SHIFT_LIMIT) & ~vouched
     # A crossing next to a scan value: the value in the scan's rounding band
     # (the Laurent scans' bound is up to BAND_FACTOR * 32 times the rounding,
     # ~1e-11 to 1e-9 of H3's terms, so a crossing within ~1e-6 relative of a
