@@ -85,7 +85,9 @@ answers at ~0.78 of the cost.
 Fallback. A point is flagged (``fallback != 0``) where this answer cannot be
 trusted to follow the reference: a scan value inside the test's rounding band,
 a crossing with ``kappa_hat > 1 + KAPPA_SLACK`` (e.g. every undamped
-coalescence, where kappa is unbounded), a bracket whose ends do not have
+coalescence, where kappa is unbounded) or an ``UNSTABLE_AT_LO`` with it
+there (``lo`` decided at ``base``, the reference's tolerance being ``base *
+kappa``), a bracket whose ends do not have
 opposite signs, or ITP not converging in :data:`ITP_STEPS` steps. A
 crossing vouched for in every way but ``kappa_hat``, up to
 :data:`KAPPA_SHIFT_LIMIT`, is refined again at the reference's own boundary
