@@ -624,13 +624,15 @@ def _resolved_zone(model, over, params, scan, first, changes, band, run, zone):
     Re(lambda) < base``, below every eigenvalue's tolerance). Where every
     zone value is proven unstable, the first unstable value is the zone's
     first and the scan's band flag stands for the values outside it only;
-    the stability changes are the same (one change, moved to the zone's
-    start), one more where the zone ended the scan. Anywhere else the band
-    flag is raised, for the reference search."""
+    the change the scan counted at the first unstable value moves to the
+    zone's start (none where that is the scan's first value; one more where
+    the zone ended the scan). Anywhere else the band flag is raised, for the
+    reference search."""
     size = scan.shape[0]
     hit = first >= 0
     zone = jnp.where(hit, zone, run)
     start = jnp.where(hit, first, size) - zone
+
     def check(t, proven):
         x = scan[jnp.clip(start + t, 0, size - 1)]
         return proven & ((t >= zone) | _zone_unstable(model, over, params, x))
