@@ -136,8 +136,13 @@ KAPPA_SLACK = 1e-2
 #: have ``kappa_hat > 1 + KAPPA_SLACK`` (Popp's median ~27). Beyond the limit
 #: (nearly defective pairs, e.g. undamped coalescences, where kappa is
 #: unbounded and LAPACK's eigenvalues carry errors ~ sqrt(eps)) the reference
-#: search decides.
-KAPPA_SHIFT_LIMIT = 1e3
+#: search decides. (1e3 until session 28; 1e4 hands the kappa pass the
+#: crossings of 1e3 to 1e4, which it vouches for where its
+#: :data:`KAPPA_SENSITIVITY` check holds: on 3000-point samples of Popp's
+#: and Shin's models, with and without preload, the reference search's
+#: points went 91, 123, 2, 79 -> 31, 77, 2, 26, every answer LAPACK's, as
+#: with limits up to 1e6, where they read 25, 75, 1, 23.)
+KAPPA_SHIFT_LIMIT = 1e4
 #: ... and only where ``kappa_hat`` at its crossing hardly depends on which
 #: shifted axis it is taken at (``base`` or ``base * kappa_hat``): within this
 #: relative amount (see :func:`critical_point_hurwitz`'s ``kappa_shift``).
