@@ -260,7 +260,12 @@ def _kappa_hat(model, over, params, x, factor=1.0):
     where the pair sits on that shifted axis, as it does at a crossing of
     ``max Re(lambda) = s``); at ``s`` itself where a real root crosses (``c0
     <= 0``). Non-finite: the cap."""
-    (M, D, K), a, sums, base, bal = _node(model, over, params, x)
+    return _node_kappa_hat(_node(model, over, params, x), factor)
+
+
+def _node_kappa_hat(node, factor=1.0):
+    """:func:`_kappa_hat` of a :func:`_node` (one model evaluation for several factors)."""
+    (M, D, K), a, sums, base, bal = node
     shift = base * factor
     c0 = quartic._taylor_shift(a, shift)[4]
     kappa = quartic.pair_condition_number(M, D, K, a, shift, bal, pair=c0 > 0)
@@ -612,9 +617,10 @@ def _zone_unstable(model, over, params, x):
     real part then exceeds ``base * kappa`` of its own condition number,
     the reference's tolerance. Never proves "stable": a value the test
     cannot call unstable so stays with the reference search."""
-    kappa_base = _kappa_hat(model, over, params, x)
-    kappa = _kappa_hat(model, over, params, x, kappa_base)
-    _, a, sums, base, _ = _node(model, over, params, x)
+    node = _node(model, over, params, x)
+    kappa_base = _node_kappa_hat(node)
+    kappa = _node_kappa_hat(node, kappa_base)
+    _, a, sums, base, _ = node
     _, _, unstable = quartic._shifted_hurwitz(a, sums, base * kappa * (1.0 + quartic.KAPPA_MARGIN))
     trusted = (jnp.abs(kappa - kappa_base) <= KAPPA_SENSITIVITY * kappa_base) & (kappa <= KAPPA_SHIFT_LIMIT)
     return unstable & trusted
