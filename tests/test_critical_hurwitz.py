@@ -581,12 +581,37 @@ def test_refined_classification_equals_two_passes(monkeypatch, name, chunk, refi
     code = batching.evaluate(quartic.hurwitz_class, (mdl,), values, shape, chunk)
     open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
     code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape, chunk, at=open_)
-    refined, still_open, first_open = batching.evaluate_refined(
+    refined, still_open, first_open, above = batching.evaluate_refined(
         quartic.hurwitz_class, quartic.hurwitz_class_1b, (mdl,), values, shape, chunk, quartic.CLASS_OPEN)
     assert first_open == open_.size > 2 * refine  # several second-stage batches
+    np.testing.assert_array_equal(above, np.zeros(0, np.int64))  # tier 1 unchecked: no codes above open
     np.testing.assert_array_equal(refined, code)
     np.testing.assert_array_equal(still_open, np.flatnonzero(code == quartic.CLASS_OPEN))
     assert name != "popp" or still_open.size > 10
+
+
+@pytest.mark.parametrize("chunk, refine", [(4096, 64), (1 << 16, 4096)])
+def test_refined_classification_marks_the_codes_above_open(monkeypatch, chunk, refine):
+    # with the in-program tier 1b (Popp's points: some CLASS_OPEN_1B) and
+    # unchecked values out of bounds (CLASS_INVALID), evaluate_refined's
+    # chunk-by-chunk marks are the codes above CLASS_OPEN, and its codes and
+    # still-open points those of one program then tier 1b where it left open
+    monkeypatch.setattr(batching, "REFINE_CHUNK", refine)
+    mdl = model("popp")
+    p = R.random_params("popp", np.random.default_rng(11), 30000)
+    p["mu"] = np.where(np.arange(30000) % 997 == 5, -1.0, p["mu"])  # out of bounds
+    values, shape = mdl.resolve(p, check=False)
+    code = batching.evaluate(quartic.hurwitz_class_refined, (mdl,), values, shape, chunk, looped=True)
+    open_ = np.flatnonzero(code == quartic.CLASS_OPEN)
+    code[open_] = batching.evaluate(quartic.hurwitz_class_1b, (mdl,), values, shape, chunk, at=open_)
+    refined, still_open, first_open, above = batching.evaluate_refined(
+        quartic.hurwitz_class_refined, quartic.hurwitz_class_1b, (mdl,), values, shape, chunk,
+        quartic.CLASS_OPEN, looped=True)
+    assert first_open == open_.size > 0
+    np.testing.assert_array_equal(refined, code)
+    np.testing.assert_array_equal(still_open, np.flatnonzero(code == quartic.CLASS_OPEN))
+    np.testing.assert_array_equal(above, np.flatnonzero(code > quartic.CLASS_OPEN))
+    assert set(np.unique(code[above])) == {quartic.CLASS_INVALID, quartic.CLASS_OPEN_1B}
 
 
 def _two_pass_codes(mdl, values, shape):

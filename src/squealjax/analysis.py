@@ -278,8 +278,8 @@ class Options:
         Wagner points: growth rates between the rounding tolerance and its
         kappa cap), both in each chunk's one program
         (:func:`quartic.hurwitz_class_refined`); tier 1b again on the open
-        points that program had no room for (~0.2% of von Wagner's), started
-        on each chunk's as it finishes (:func:`batching.evaluate_refined`;
+        points that program had no room for (~0.9% of von Wagner's), gathered
+        and started from each chunk's as it finishes (:func:`batching.evaluate_refined`;
         open points are in bounds); the tiered indicator on what is still
         open (~0 of von Wagner's).
 
@@ -290,11 +290,10 @@ class Options:
             tier 1b left to the tiered indicator.
         """
         with float64():
-            code, open_, first_open = batching.evaluate_refined(
+            # marked: the codes above CLASS_OPEN (CLASS_INVALID, CLASS_OPEN_1B), found chunk by chunk
+            code, open_, first_open, marked = batching.evaluate_refined(
                 quartic.hurwitz_class_refined, quartic.hurwitz_class_1b, (model,), values, shape,
                 self.stability_chunk_size, quartic.CLASS_OPEN, looped=True)
-            # the codes above CLASS_OPEN (CLASS_INVALID, CLASS_OPEN_1B) in one pass over all of them
-            marked = np.flatnonzero(code > quartic.CLASS_OPEN)
             if (code[marked] == quartic.CLASS_INVALID).any():
                 _raise_out_of_bounds(model, values)
             open_ = np.union1d(open_, marked)

@@ -597,6 +597,52 @@ def evaluate(
 REFINE_CHUNK = 1 << 12
 
 
+class _Staged:
+    """The second stage's points of :func:`evaluate_refined`, their
+    parameters gathered as each first-stage chunk finishes, into aligned
+    buffers of ``batch`` points (JAX aliases them: a buffer handed over is
+    never refilled).
+
+    Gathered then, a chunk's points are still in the shared cache (its
+    parameters were read by the chunk's program just before): gathering
+    ~2200 of 2^20 random von Wagner points after the first stage, when they
+    were long evicted, took ~190 us of the calling thread (~13000 cache
+    misses) while the devices were idle; per chunk ~5 us of overlapped work."""
+
+    def __init__(self, layout: _Layout, batch: int):
+        self.layout, self.batch = layout, batch
+        self.buf, self.idx, self.count = None, [], 0
+
+    def add(self, idx: np.ndarray) -> list:
+        """Gather the points ``idx`` (flat, of the layout); returns the full
+        batches ``(idx, buffer)`` it completed."""
+        full = []
+        while idx.size:
+            if self.buf is None:
+                self.buf = _aligned_empty((len(self.layout.varying), _width(self.batch) + HEAD))
+            take = idx[: self.batch - self.count]
+            at = take if self.layout.at is None else self.layout.at[take]
+            for row, v in zip(self.buf, self.layout.varying):
+                np.take(v, at, out=row[self.count : self.count + take.size], mode="clip")
+            self.idx.append(take)
+            self.count += take.size
+            idx = idx[take.size :]
+            if self.count == self.batch:
+                full.append(self.flush(self.batch))
+        return full
+
+    def flush(self, width: int):
+        """``(idx, (arrays, offsets))`` of the points gathered so far, as
+        :func:`compiled` takes them at chunk length ``width`` (>= their
+        number), padded by repeating the last; the buffer is not reused."""
+        n, buf = self.count, self.buf
+        for row in buf:
+            row[n : width + HEAD] = row[n - 1]
+        idx = np.concatenate(self.idx) if len(self.idx) > 1 else self.idx[0]
+        self.buf, self.idx, self.count = None, [], 0
+        return idx, (tuple(row[: width + HEAD] for row in buf), np.zeros(len(buf), np.int32))
+
+
 def evaluate_refined(
     first_fn: Callable,
     second_fn: Callable,
@@ -609,7 +655,7 @@ def evaluate_refined(
     min_chunk: int = FALLBACK_MIN_CHUNK,
     looped: bool = False,
     size_growth: int = CHEAP_SIZE_GROWTH,
-) -> tuple[np.ndarray, np.ndarray, int]:
+) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """A cheap classifier and its refinement: ``first_fn`` at every point,
     then ``second_fn`` at the points it left open (output ``open_code``).
 
@@ -617,8 +663,9 @@ def evaluate_refined(
     ``evaluate(second_fn, ..., at=<its open points>)`` (elementwise kernels:
     bit for bit), but the second stage overlaps the first instead of
     following it: each first-stage chunk's open points are gathered as soon
-    as it finishes, and every :data:`REFINE_CHUNK` of them start the second
-    kernel on the next device, behind the first stage's chunks in flight.
+    as it finishes (:class:`_Staged`), and every :data:`REFINE_CHUNK` of
+    them start the second kernel on the next device, behind the first
+    stage's chunks in flight.
     (Gathering, after the whole first stage, the ~3% of 2^20 von Wagner
     points tier 1 leaves open took 1-3 ms of one thread, numpy's gather
     being ~7 ns an element, while the other core waited; overlapped,
@@ -636,50 +683,50 @@ def evaluate_refined(
             many points.
 
     Returns:
-        ``(codes, still_open, first_open)``: the flat codes (fresh,
+        ``(codes, still_open, first_open, above)``: the flat codes (fresh,
         writable), the sorted flat indices of the points the second stage
-        left open too, and how many the first left open.
+        left open too, how many the first left open, and the sorted flat
+        indices of the first stage's codes above ``open_code`` (found in
+        the same pass over each chunk's codes as its open points, not in
+        one more pass over all of them after the last).
     """
     layout = _Layout(params, shape)
     if layout.total == 0:
         codes = _empty_outputs(first_fn, static, layout, looped).reshape(-1)
-        return codes, np.zeros(0, np.int64), 0
+        return codes, np.zeros(0, np.int64), 0, np.zeros(0, np.int64)
     size = _chunk_length(layout.total, chunk_size, 1, size_growth, True)
     pipeline = _Pipeline(-(-layout.total // size), True)
     first, second = (layout.kernels(fn, static, pipeline.devices, lp)
                      for fn, lp in ((first_fn, looped), (second_fn, False)))
     results = _Results(layout.total)
     batch = min(REFINE_CHUNK, chunk_size)
-    staged, still_open, counts = [], [], {"first_open": 0, "staged": 0}
+    staged = _Staged(layout, batch)
+    still_open, above, counts = [], [], {"first_open": 0}
 
-    def start_second(idx):
-        width = _width(_chunk_length(idx.size, batch, min_chunk, size_growth, spread=False))
-
+    def start_second(idx, inputs):
         def finished(codes):
             results.arrays[idx] = codes
             still_open.append(idx[codes == open_code])
 
-        pipeline.start(second, layout.gathered(idx, width), idx.size, layout.fixed, finished)
+        pipeline.start(second, inputs, idx.size, layout.fixed, finished)
 
     def first_done(start, codes):
         results.put(start, codes)
-        local = np.flatnonzero(codes == open_code)
+        local = np.flatnonzero(codes >= open_code)
         if local.size:
+            which = codes[local]
+            if which.max() > open_code:
+                above.append(local[which > open_code] + start)
+                local = local[which == open_code]
             counts["first_open"] += local.size
-            counts["staged"] += local.size
-            staged.append(local + start)
-            if counts["staged"] >= batch:
-                ready = np.concatenate(staged)
-                full = ready.size - ready.size % batch
-                for lo in range(0, full, batch):
-                    start_second(ready[lo : lo + batch])
-                staged[:] = [ready[full:]] if full < ready.size else []
-                counts["staged"] = ready.size - full
+            for idx, inputs in staged.add(local + start):
+                start_second(idx, inputs)
 
     _start_chunks(pipeline, first, layout, size, first_done)
     pipeline.settle()  # the last first-stage chunks stage their open points too
-    if staged:
-        start_second(np.concatenate(staged))
+    if staged.count:
+        start_second(*staged.flush(_width(_chunk_length(staged.count, batch, min_chunk, size_growth, spread=False))))
         pipeline.settle()
     left = np.sort(np.concatenate(still_open)) if still_open else np.zeros(0, np.int64)
-    return results.arrays, left, counts["first_open"]
+    marked = np.concatenate(above) if above else np.zeros(0, np.int64)
+    return results.arrays, left, counts["first_open"], marked

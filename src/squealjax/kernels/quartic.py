@@ -1132,11 +1132,18 @@ CLASS_OPEN_1B = 4
 #: :func:`hurwitz_class_refined` batched: tier 1b runs, in the same program,
 #: on at most REFINE_PICKS open points of each group of REFINE_GROUP
 #: consecutive points. Tier 1 leaves ~3% of random von Wagner points open
-#: (~1 a group), so 2 of 32 take ~88% of them for tier 1b slots of 6.25% of
-#: the points (each slot ~3x a point's tier 1, whether a point fills it or not);
-#: a group with more open points leaves the rest :data:`CLASS_OPEN`.
+#: (~1 a group): 1 of 32 takes ~2/3 of them for tier 1b slots of 3.1% of
+#: the points (each slot ~3x a point's tier 1, whether a point fills it or
+#: not); a group with more open points leaves the rest :data:`CLASS_OPEN`,
+#: to the caller's second tier-1b pass (~0.9% of the points). 2 of 32 took
+#: ~88% for slots of 6.25%, when that pass gathered its points after every
+#: chunk had run (cache misses); since it gathers them as each chunk
+#: finishes (:class:`squealjax.kernels.batching._Staged`), 1 of 32 is the
+#: faster: the chunk program alone 4.09 -> 3.67 ms per 2^20 points on 2
+#: devices, ``is_stable`` 2-5% (alternating in one process; von Wagner's,
+#: Shin's and Popp's random points, none slower).
 REFINE_GROUP = 32
-REFINE_PICKS = 2
+REFINE_PICKS = 1
 
 
 def _refined_point(model, params):
