@@ -397,18 +397,6 @@ class _Layout:
         return {d: compiled(point_fn, *static, names=self.names, fixed_names=self.fixed_names, device=d,
                             looped=looped) for d in devices}
 
-    def gathered(self, idx: np.ndarray, width: int) -> tuple:
-        """``(arrays, offsets)`` of the points ``idx`` (of :attr:`shape`) as
-        :func:`compiled` takes them: copied into the rows of a fresh aligned
-        buffer (aliased by JAX, so not reused), padded by repeating the last
-        point."""
-        if self.at is not None:
-            idx = self.at[idx]
-        buf = _aligned_empty((len(self.names), width + HEAD))
-        for row, v in zip(buf, self.varying):
-            _take_padded(row, v, idx)
-        return tuple(buf), np.zeros(len(self.names), np.int32)
-
 
 def _width(size: int) -> int:
     """The compiled length of a chunk of ``size`` points (a multiple of :data:`LANES`)."""
@@ -607,7 +595,9 @@ class _Staged:
     parameters were read by the chunk's program just before): gathering
     ~2200 of 2^20 random von Wagner points after the first stage, when they
     were long evicted, took ~190 us of the calling thread (~13000 cache
-    misses) while the devices were idle; per chunk ~5 us of overlapped work."""
+    misses, ~86 ns a point) while the devices were idle; gathered chunk by
+    chunk, overlapped with the chunks in flight, ~52 ns a point (~30 us for
+    a chunk's ~600, with one tier-1b pick a group in the program)."""
 
     def __init__(self, layout: _Layout, batch: int):
         self.layout, self.batch = layout, batch
