@@ -156,6 +156,10 @@ def test_bench_command_writes_every_row(tmp_path):
         assert other["max_rel_diff_vs_eigenvalues"] < 1e-9
         assert other["compared_points"] > 0
     assert any(r["row"].startswith("sweep end-to-end") for r in data["rows"])
+    # the API rows' steady calls with their CPU clocks: the calling thread's is part of the process's
+    timed = [r for r in data["rows"] if "cpu" in r]
+    assert {r["kind"] for r in timed} == {"eigenvalues", "stability", "critical"}
+    assert all(0 <= r["cpu"]["caller_cpu_s"] <= r["cpu"]["process_cpu_s"] and r["cpu"]["wall_s"] > 0 for r in timed)
 
 
 def test_bench_worker_measures_the_api_and_the_kernels_alone(monkeypatch):
@@ -198,8 +202,12 @@ def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():
     benchmark.timed(fn, 3, min_time=1e9)  # a fast call and a long minimum: capped
     assert len(calls) == 1 + benchmark.MAX_REPS
     fn, calls = counter(0.02)
-    benchmark.timed(fn, 1, min_time=0.1)  # 0.1 s of 0.02 s calls: about 5 (sleep may overshoot)
+    cpu = {}
+    benchmark.timed(fn, 1, min_time=0.1, cpu=cpu)  # 0.1 s of 0.02 s calls: about 5 (sleep may overshoot)
     assert 3 <= len(calls) - 1 <= 6
+    # the medians of the steady calls' clocks: a sleeping call takes its wall time, not CPU time
+    assert cpu["wall_s"] >= 0.02 and 0 <= cpu["caller_cpu_s"] <= cpu["process_cpu_s"]
+    assert cpu["caller_cpu_s"] < 0.5 * cpu["wall_s"]
     fn, calls = counter()
     _, first, best = benchmark.timed(fn, 0, min_time=1e9)
     assert len(calls) == 1 and best == first

@@ -98,22 +98,32 @@ MIN_STEADY_S = 1.0
 MAX_REPS = 50
 
 
-def timed(fn, reps: int, min_time: float | None = None) -> tuple[object, float, float]:
+def timed(fn, reps: int, min_time: float | None = None, cpu: dict | None = None) -> tuple[object, float, float]:
     """(result, first-call seconds, best steady-state seconds): ``fn`` once,
     then at least ``reps`` more times and until those took ``min_time`` in
     all (default :data:`MIN_STEADY_S`), but no more than ``max(reps,
-    MAX_REPS)`` times; ``reps == 0``: the first call only."""
+    MAX_REPS)`` times; ``reps == 0``: the first call only.
+
+    ``cpu``: a dict to fill with the steady calls' medians (seconds a call):
+    ``wall_s``, ``caller_cpu_s`` (the calling thread's CPU time: the API's
+    Python, dispatches, gathers and copies, which share the cores with the
+    devices' threads) and ``process_cpu_s`` (all threads); their clocks are
+    read outside the timed window."""
     min_time = MIN_STEADY_S if min_time is None else min_time
     t0 = time.perf_counter()
     out = fn()
     first = time.perf_counter() - t0
     best = first if reps == 0 else math.inf
-    done, spent = 0, 0.0
+    done, spent, calls = 0, 0.0, []
     while reps and (done < reps or spent < min_time) and done < max(reps, MAX_REPS):
+        c0, p0 = time.thread_time(), time.process_time()
         t0 = time.perf_counter()
         out = fn()
         dt = time.perf_counter() - t0
+        calls.append((dt, time.thread_time() - c0, time.process_time() - p0))
         best, done, spent = min(best, dt), done + 1, spent + dt
+    if cpu is not None and calls:
+        cpu.update(zip(("wall_s", "caller_cpu_s", "process_cpu_s"), (float(x) for x in np.median(calls, axis=0))))
     return out, first, best
 
 
@@ -212,12 +222,14 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     M, D, K = matrices(points)
     A = state_matrices(M, D, K)
 
-    def row(name, kind, n_points, first, best, accuracy=None, note=""):
+    def row(name, kind, n_points, first, best, accuracy=None, note="", cpu=None):
         r = {
             "row": name, "kind": kind, "points": n_points, "points_per_s": n_points / best,
             "steady_s": best, "compile_s": max(first - best, 0.0), "peak_rss_mb": peak_rss_mb(),
             "accuracy": accuracy, "note": note,
         }
+        if cpu:
+            r["cpu"] = cpu
         rows.append(r)
         print(f"  {name:42s} {r['points_per_s']:12.4g} pts/s  compile {r['compile_s']:6.2f}s", flush=True)
         return r
@@ -238,8 +250,9 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     with jax.enable_x64(True):
         Mj, Dj, Kj = (jnp.asarray(x) for x in (M, D, K))
         declined = float(np.mean(~np.asarray(jax.jit(pair_roots.pair_roots)(Mj, Dj, Kj)[2])))
-    lam, first, best = timed(lambda: sj.eigenvalues("vonwagner", **points), reps)
-    row("squealjax eigenvalues (auto: pair roots)", "eigenvalues", n, first, best,
+    cpu = {}
+    lam, first, best = timed(lambda: sj.eigenvalues("vonwagner", **points), reps, cpu=cpu)
+    row("squealjax eigenvalues (auto: pair roots)", "eigenvalues", n, first, best, cpu=cpu,
         accuracy={"max_rel_err": match_error(lam[sub], ref[sub]), "general_path_share": declined},
         note="public API: two-pair closed form + one Newton step per pair, the general factorisation where declined")
     with jax.enable_x64(True):
@@ -259,7 +272,8 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
         accuracy={"max_rel_err": match_error(lam[: sub.stop], ref[: min(nref, sub.stop)])}, note="LAPACK path")
 
     # -- stability ----------------------------------------------------------
-    stable, first, best = timed(lambda: sj.is_stable("vonwagner", **points), reps)
+    stable_cpu = {}
+    stable, first, best = timed(lambda: sj.is_stable("vonwagner", **points), reps, cpu=stable_cpu)
     ref_stable, rfirst, rbest = timed(lambda: sj.Options(method="eigenvalues").is_stable("vonwagner", **points), 0)
     disagree = int(np.sum(stable != ref_stable))
     # which stage of is_stable decides: tier 1, tier 1b on its open points (in
@@ -273,7 +287,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
                                         batching.CLASSIFICATION_CHUNK_SIZE, looped=True)
     tier_share = {"open_after_tier1": float(np.mean(tier1_codes == quartic.CLASS_OPEN)),
                   "open_after_program": open_host / n, "open_after_tier1b": open1b / n}
-    row("squealjax is_stable (auto: tier 1, 1b, tiered)", "stability", n, first, best,
+    row("squealjax is_stable (auto: tier 1, 1b, tiered)", "stability", n, first, best, cpu=stable_cpu,
         accuracy={"disagreements": disagree, **tier_share},
         note="public API (checks, chunking, padding): tier 1 and tier 1b in each chunk's program, tier 1b "
         "again on the open points it had no room for, the tiered indicator on what is left")
@@ -288,7 +302,9 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
 
     # -- critical speed -----------------------------------------------------
     cpoints = make_points(n_crit, seed=2, omega=False)
-    res, first, best = timed(lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), reps)
+    critical_cpu = {}
+    res, first, best = timed(lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), reps,
+                             cpu=critical_cpu)
     sub_ref = {k: v[:n_crit_ref] for k, v in cpoints.items()}
     ref_res, rfirst, rbest = timed(
         lambda: sj.Options(method="eigenvalues").critical_result("vonwagner", "Omega", 1e-2, 1e4, **sub_ref), 0)
@@ -311,7 +327,7 @@ def run_rows(n: int, n_crit: int, n_crit_ref: int, n_numpy_crit: int, reps: int)
     a, b = res.value[:n_crit_ref], ref_res.value
     both = np.isfinite(a) & np.isfinite(b)
     rel = float(np.max(np.abs(a[both] - b[both]) / np.abs(b[both]))) if both.any() else 0.0
-    row("squealjax critical Omega (auto)", "critical", n_crit, first, best,
+    row("squealjax critical Omega (auto)", "critical", n_crit, first, best, cpu=critical_cpu,
         accuracy={"max_rel_diff_vs_eigenvalues": rel,
                   "status_disagreements": int(np.sum(res.status[:n_crit_ref] != ref_res.status)),
                   "compared_points": int(n_crit_ref)},
@@ -666,6 +682,10 @@ hi = 1e4
 # ---------------------------------------------------------------------------
 # output
 # ---------------------------------------------------------------------------
+#: The public call of each kind of row that :func:`run` times with its CPU clocks.
+API_CALLS = {"eigenvalues": "eigenvalues", "stability": "is_stable", "critical": "critical_result"}
+
+
 def fmt(x, spec=".3g"):
     return "-" if x is None else format(x, spec)
 
@@ -690,6 +710,13 @@ def print_table(result: dict) -> None:
         print(f"{r['row']:46s} {r['points_per_s']:10.3g} {fmt(r.get('x_numpy_eigvals')):>8s} "
               f"{fmt(r.get('x_vmap_eigvals')):>8s} {fmt(r.get('x_numpy_bisection')):>8s} "
               f"{fmt(r.get('compile_s'), '.2f'):>9s} {r['peak_rss_mb']:7.0f}  {acc_s}")
+    timed_rows = [r for r in result["rows"] if r.get("cpu")]
+    if timed_rows:
+        print("\nsteady calls of the API rows (medians): wall, the calling thread's CPU, the process's CPU:")
+        for r in timed_rows:
+            c = r["cpu"]
+            print(f"  {API_CALLS[r['kind']]:16s} {1e3 * c['wall_s']:8.2f} ms  {1e3 * c['caller_cpu_s']:8.2f} ms  "
+                  f"{1e3 * c['process_cpu_s']:8.2f} ms")
     if result.get("cores_experiment"):
         print("\nusing every core (public API, steady-state points/s, fresh process each):")
         for r in result["cores_experiment"]:
@@ -738,6 +765,16 @@ def markdown(result: dict) -> str:
                               *("" if r.get(k) is None else fmt(r[k])
                                 for k in ("x_numpy_eigvals", "x_vmap_eigvals", "x_numpy_bisection")),
                               fmt(r.get("compile_s"), ".2f"), f"{r['peak_rss_mb']:.0f}", acc]))
+    timed_rows = [r for r in result["rows"] if r.get("cpu")]
+    if timed_rows:
+        lines += ["", "Where the API rows' steady calls go (medians of the calls; CPU time of the calling "
+                  "thread, which shares the cores with the devices' threads, and of the process):", "",
+                  _md_row(["call", "wall ms", "calling thread CPU ms", "process CPU ms", "process CPU / wall"]),
+                  _md_row(["---"] * 5)]
+        for r in timed_rows:
+            c = r["cpu"]
+            lines.append(_md_row([API_CALLS[r["kind"]], fmt(1e3 * c["wall_s"], ".2f"), fmt(1e3 * c["caller_cpu_s"], ".2f"),
+                                  fmt(1e3 * c["process_cpu_s"], ".2f"), fmt(c["process_cpu_s"] / c["wall_s"], ".2f")]))
     if result.get("cores_experiment"):
         kernels = ("is_stable", "eigenvalues", "critical")
         one = next((r for r in result["cores_experiment"] if r["config"] == "one-core" and "error" not in r), None)
