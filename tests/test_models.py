@@ -181,3 +181,55 @@ def _compare_twins(vw, twin):
     # coefficients are small differences of large terms: up to 3.5e-11
     # measured), so the bracket closed around it moves too
     np.testing.assert_allclose(a.value, b.value, rtol=1e-10)
+
+
+def _bound_probes(lower: float, upper: float) -> np.ndarray:
+    """Values at and around a parameter's bounds, and the non-finite ones."""
+    big = np.finfo(np.float64).max
+    probes = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1.0, -1.0, 5e-324, -5e-324, 1e300, -1e300, big, -big]
+    for bound in (lower, upper):
+        if math.isfinite(bound):
+            probes += [bound, np.nextafter(bound, np.inf), np.nextafter(bound, -np.inf)]
+    return np.array(probes, dtype=np.float64)
+
+
+def _direct(p, values):
+    return np.isfinite(values) & p.contains(values)
+
+
+@pytest.mark.parametrize("name", MODELS + ["bounds"])
+def test_in_bounds_in_two_comparisons_equals_isfinite_and_contains(name):
+    # the kernels' parameter checks (Model.in_bounds, Parameter.finite_and_contains:
+    # two integer comparisons of an order-preserving key of the bits) answer as
+    # numpy's isfinite and the bounds' own comparisons (Model.check_value) do,
+    # for every built-in parameter and every kind of bound (open, closed,
+    # infinite, at zero), eagerly and compiled: XLA's flushing of subnormals
+    # to zero, under which a compiled 5e-324 > 0 is False, must not change them
+    import jax
+
+    from squealjax.models._base import Parameter
+
+    if name == "bounds":
+        params = [Parameter("x", "-", 1.0, "probe", lower, upper, lower_open=lo_open, upper_open=up_open)
+                  for lower in (-math.inf, -2.0, 0.0, 1e-3) for upper in (2.0, math.inf)
+                  for lo_open in (False, True) for up_open in (False, True)]
+        params += [Parameter("y", "-", -1.0, "probe", -3.0, 0.0, upper_open=up_open) for up_open in (False, True)]
+    else:
+        params = list(sj.model(name).parameters)
+    with jax.enable_x64(True):
+        for p in params:
+            values = _bound_probes(p.lower, p.upper)
+            want = _direct(p, values)
+            assert want.any() and not want.all()
+            np.testing.assert_array_equal(np.asarray(p.finite_and_contains(values)), want, err_msg=p.name)
+            traced = jax.jit(p.finite_and_contains)(jnp.asarray(values))
+            np.testing.assert_array_equal(np.asarray(traced), want, err_msg=p.name)
+        if name != "bounds":
+            # every parameter at its default but one, which takes each of its probes in turn
+            mdl = sj.model(name)
+            rows = [(p.name, v) for p in mdl.parameters for v in _bound_probes(p.lower, p.upper)]
+            point = {p.name: np.array([v if k == p.name else p.default for k, v in rows]) for p in mdl.parameters}
+            want = np.all([_direct(mdl.parameter(k), v) for k, v in point.items()], axis=0)
+            got = jax.jit(mdl.in_bounds)({k: jnp.asarray(v) for k, v in point.items()})
+            assert want.any() and not want.all()
+            np.testing.assert_array_equal(np.asarray(got), want)
