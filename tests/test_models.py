@@ -186,7 +186,7 @@ def _compare_twins(vw, twin):
 def _bound_probes(lower: float, upper: float) -> np.ndarray:
     """Values at and around a parameter's bounds, and the non-finite ones."""
     big = np.finfo(np.float64).max
-    probes = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1.0, -1.0, 5e-324, -5e-324, 1e300, -1e300, big, -big]
+    probes = [np.nan, -np.nan, np.inf, -np.inf, 0.0, -0.0, 1.0, -1.0, 5e-324, -5e-324, 1e300, -1e300, big, -big]
     for bound in (lower, upper):
         if math.isfinite(bound):
             probes += [bound, np.nextafter(bound, np.inf), np.nextafter(bound, -np.inf)]

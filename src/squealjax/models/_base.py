@@ -116,7 +116,8 @@ class Parameter:
         infinities; NaN's keys lie beyond them. Measured in the tier-1
         program (2^20 von Wagner points, six varying parameters, 2 devices):
         ``isfinite`` and the float comparisons cost ~0.45 ms there (3.02-3.23
-        ms against 2.63-2.66 unchecked), this ~0.1 ms."""
+        ms against 2.63-2.66 unchecked), these keys nothing measurable
+        (2.65-2.68 ms)."""
         key = _order_key(value)
         lower_ok = key >= _bound_key(self.lower, included=not self.lower_open, upper=False)
         upper_ok = key <= _bound_key(self.upper, included=not self.upper_open, upper=True)
