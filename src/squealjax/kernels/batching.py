@@ -618,13 +618,14 @@ class _Staged:
             self.count += take.size
             idx = idx[take.size :]
             if self.count == self.batch:
-                full.append(self.flush(self.batch))
+                full.append(self.flush(_width(self.batch)))  # the compiled length: a multiple of LANES
         return full
 
     def flush(self, width: int):
         """``(idx, (arrays, offsets))`` of the points gathered so far, as
         :func:`compiled` takes them at chunk length ``width`` (>= their
-        number), padded by repeating the last; the buffer is not reused."""
+        number, a multiple of :data:`LANES`, at most the buffer's),
+        padded by repeating the last; the buffer is not reused."""
         n, buf = self.count, self.buf
         for row in buf:
             row[n : width + HEAD] = row[n - 1]
