@@ -173,10 +173,47 @@ def test_bench_worker_measures_the_api_and_the_kernels_alone(monkeypatch):
     out = benchmark.worker("one-core", 2048, 256, reps=1)
     for call in ("is_stable", "eigenvalues", "critical"):
         assert out[call]["points_per_s"] > 0
+        # the CPU a call costs, all threads, and so a point
+        c = out[call]
+        assert c["wall_s"] > 0 and c["process_cpu_s"] > 0
+        points = 256 if call == "critical" else 2048
+        assert c["cpu_ns_per_point"] == pytest.approx(1e9 * c["process_cpu_s"] / points)
     assert set(out["kernels_alone"]) == set(benchmark.KERNELS_ALONE)
     assert all(rate > 0 for rate in out["kernels_alone"].values())
     alone = benchmark.kernel_alone("critical", benchmark.make_points(300, omega=False), 1)
     assert alone["points"] == alone["chunk"] == 300 and alone["points_per_s"] > 0
+
+
+def test_bench_side_by_side_workers_meet_at_barriers_and_sum_their_rates(tmp_path, monkeypatch):
+    # process-per-core: one one-core worker a core, their steady calls started
+    # together at a barrier of files, their rates summed (the machine's
+    # throughput); here one rank in this process, and a barrier nobody else reaches
+    from squealjax import benchmark
+
+    monkeypatch.setattr(benchmark, "MIN_STEADY_S", 0.0)
+    out = benchmark.worker("process-per-core", 2048, 256, reps=1, sync=(str(tmp_path), 0, 1))
+    assert all(out[call]["points_per_s"] > 0 for call in benchmark.WORKER_CALLS)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{c}.0" for c in benchmark.WORKER_CALLS)
+    with pytest.raises(RuntimeError, match=r"workers \[1\] did not reach 'critical' within 0.05 s"):
+        benchmark.barrier(tmp_path, "critical", 0, 2, timeout=0.05)
+
+    def result(rate, cpu):
+        return {"devices": 1, **{call: {"points_per_s": rate, "compile_s": 1.0, "wall_s": 1.0 / rate,
+                                        "process_cpu_s": cpu, "cpu_ns_per_point": 10.0 * cpu}
+                                 for call in benchmark.WORKER_CALLS}}
+
+    both = benchmark.side_by_side("process-per-core", [result(100.0, 1.0), result(300.0, 3.0)])
+    assert both["devices"] == both["processes"] == 2
+    for call in benchmark.WORKER_CALLS:
+        assert both[call]["points_per_s"] == 400.0 and both[call]["per_process"] == [100.0, 300.0]
+        assert both[call]["process_cpu_s"] == 2.0 and both[call]["cpu_ns_per_point"] == 20.0
+    # its row among the configurations, with the CPU table, in the Markdown
+    one = {"config": "one-core", **result(200.0, 1.0)}
+    text = benchmark.markdown({"machine": {"cpu": "x", "cores": 2, "jax": "j", "numpy": "n"},
+                               "args": {"points": 1, "critical_points": 1}, "rows": [],
+                               "cores_experiment": [one, both]})
+    assert "| process-per-core | 2 | 400 (2.00x) | 400 (2.00x) | 400 (2.00x) |" in text
+    assert "| process-per-core | 20 (2.00x) | 20 (2.00x) | 20 (2.00x) |" in text
 
 
 def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():

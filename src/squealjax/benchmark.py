@@ -11,9 +11,12 @@ after the row, and its accuracy against the LAPACK reference. Then two
 experiments: how the public API scales from one core to all (pinned to one
 core, all cores on one JAX device, one device per core as squealjax sets up
 by default; see :mod:`squealjax.devices`) for is_stable, eigenvalues and
-critical speeds, with the compiled kernels alone timed on the pinned core
-(times the cores: the most these kernels can reach on the machine, the
-*ceiling*), and JAX's persistent compilation cache (cold vs. warm process).
+critical speeds, with the CPU time a point costs in each, the compiled
+kernels alone timed on the pinned core (times the cores: the most these
+kernels can reach on the machine, the *ceiling*) and, for comparison, one
+pinned one-core process a core side by side (what the cores give where
+nothing is shared in a process); and JAX's persistent compilation cache
+(cold vs. warm process).
 The table is printed and written to JSON (``--out``).
 """
 
@@ -545,11 +548,47 @@ WORKER_CONFIGS = {
     "one-device": {"env": {"SQUEALJAX_CPU_DEVICES": "1"}},
     # every core, one device per core, chunks dealt out in turn (the default)
     "device-per-core": {"env": {}},
+    # not the API's configuration but the machine's: one one-core process per
+    # core, side by side, each pinned to its own core and timing the same calls
+    # at the same moments (their rates summed); what the cores give where
+    # nothing is shared in a process (JAX's runtime, its thread pool, the
+    # calling thread), against which device-per-core's shortfall is measured
+    "process-per-core": {"env": {}, "per_core": True},
 }
 
+#: The API calls each worker times, in order.
+WORKER_CALLS = ("is_stable", "eigenvalues", "critical")
+#: Seconds a process-per-core worker waits at a barrier for the others.
+BARRIER_TIMEOUT_S = 900.0
 
-def worker(config: str, n: int, n_crit: int, reps: int = 3) -> dict:
-    """Steady-state public is_stable and critical_result in this process (see WORKER_CONFIGS)."""
+
+def barrier(folder: str | Path, label: str, rank: int, ranks: int, timeout: float | None = None) -> None:
+    """Wait until all ``ranks`` workers sharing ``folder`` have reached
+    ``label`` (each leaves a file ``label.rank``); raises RuntimeError after
+    ``timeout`` seconds (default :data:`BARRIER_TIMEOUT_S`)."""
+    folder = Path(folder)
+    timeout = BARRIER_TIMEOUT_S if timeout is None else timeout
+    (folder / f"{label}.{rank}").touch()
+    deadline = time.monotonic() + timeout
+    while True:
+        missing = [r for r in range(ranks) if not (folder / f"{label}.{r}").exists()]
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"side-by-side worker {rank}: workers {missing} did not reach {label!r} "
+                               f"within {timeout:g} s")
+        time.sleep(0.001)
+
+
+def worker(config: str, n: int, n_crit: int, reps: int = 3, sync: tuple[str, int, int] | None = None) -> dict:
+    """Steady-state public is_stable, eigenvalues and critical_result in this
+    process (see WORKER_CONFIGS): each call's ``points_per_s``, ``compile_s``
+    and the medians of its steady calls' ``wall_s`` and ``process_cpu_s``
+    (all threads: the CPU a call costs, however many cores it ran on).
+
+    ``sync``: ``(folder, rank, ranks)`` of a process-per-core worker: each
+    call runs once (compiling) and then waits at a :func:`barrier` until the
+    other workers are there too, so that their steady calls run side by side."""
     import jax
 
     import squealjax as sj
@@ -557,13 +596,25 @@ def worker(config: str, n: int, n_crit: int, reps: int = 3) -> dict:
     out = {"config": config, "devices": jax.device_count()}
     points = make_points(n, seed=1)
     cpoints = make_points(n_crit, seed=2, omega=False)
-    for label, call, count in (
-        ("is_stable", lambda: sj.is_stable("vonwagner", **points), n),
-        ("eigenvalues", lambda: sj.eigenvalues("vonwagner", **points), n),
-        ("critical", lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), n_crit),
-    ):
-        _, first, best = timed(call, reps)
-        out[label] = {"points_per_s": count / best, "compile_s": max(first - best, 0.0)}
+    calls = {
+        "is_stable": (lambda: sj.is_stable("vonwagner", **points), n),
+        "eigenvalues": (lambda: sj.eigenvalues("vonwagner", **points), n),
+        "critical": (lambda: sj.critical_result("vonwagner", "Omega", 1e-2, 1e4, **cpoints), n_crit),
+    }
+    for label in WORKER_CALLS:
+        call, count = calls[label]
+        cpu: dict = {}
+        if sync is None:
+            _, first, best = timed(call, reps, cpu=cpu)
+        else:
+            t0 = time.perf_counter()
+            call()
+            first = time.perf_counter() - t0
+            barrier(sync[0], label, sync[1], sync[2])
+            _, _, best = timed(call, reps, cpu=cpu)
+        out[label] = {"points_per_s": count / best, "compile_s": max(first - best, 0.0),
+                      "wall_s": cpu.get("wall_s"), "process_cpu_s": cpu.get("process_cpu_s"),
+                      "cpu_ns_per_point": None if not cpu else 1e9 * cpu["process_cpu_s"] / count}
     if config == "one-core":  # the kernels alone on one core: times the cores, this machine's ceiling for them
         out["kernels_alone"] = {kind: kernel_alone(kind, points if kind != "critical" else cpoints, reps)["points_per_s"]
                                 for kind in KERNELS_ALONE}
@@ -571,18 +622,51 @@ def worker(config: str, n: int, n_crit: int, reps: int = 3) -> dict:
 
 
 def run_worker(config: str, n: int, n_crit: int) -> dict:
+    """The result of :func:`worker` in fresh processes of ``config`` (see
+    :data:`WORKER_CONFIGS`); ``{"config", "error": [...]}`` where one failed."""
     cfg = WORKER_CONFIGS[config]
     env = {**os.environ, **cfg["env"]}
     cmd = _SELF + ["--worker", config, "--points", str(n), "--critical-points", str(n_crit),
                    "--min-time", str(MIN_STEADY_S)]
+    if (cfg.get("taskset") or cfg.get("per_core")) and shutil.which("taskset") is None:
+        return {"config": config, "error": ["taskset not found (util-linux): cannot pin to one core"]}
+    if cfg.get("per_core"):
+        from squealjax.devices import usable_cores
+
+        cores = sorted(os.sched_getaffinity(0))[: usable_cores()]
+        if len(cores) < 2:
+            return {"config": config, "error": [f"needs 2 cores or more, {len(cores)} usable"]}
+        with tempfile.TemporaryDirectory() as sync:
+            procs = [subprocess.Popen(["taskset", "-c", str(core)] + cmd + ["--sync", sync, "--rank", str(rank),
+                                                                            "--ranks", str(len(cores))],
+                                      env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                     for rank, core in enumerate(cores)]
+            outputs = [p.communicate() for p in procs]
+        failed = [err for p, (_, err) in zip(procs, outputs) if p.returncode != 0]
+        if failed:
+            return {"config": config, "error": failed[0].strip().splitlines()[-1:] or ["failed"]}
+        return side_by_side(config, [json.loads(out.strip().splitlines()[-1]) for out, _ in outputs])
     if cfg.get("taskset"):
-        if shutil.which("taskset") is None:
-            return {"config": config, "error": ["taskset not found (util-linux): cannot pin to one core"]}
         cmd = ["taskset", "-c", cfg["taskset"]] + cmd
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         return {"config": config, "error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def side_by_side(config: str, results: list[dict]) -> dict:
+    """One result of the :func:`worker` results of processes that ran side
+    by side: their devices and rates summed (the machine's throughput), the
+    rest averaged, and each one's rate under ``per_process``."""
+    out = {"config": config, "devices": sum(r["devices"] for r in results), "processes": len(results)}
+    for label in WORKER_CALLS:
+        rows = [r[label] for r in results]
+        out[label] = {"points_per_s": sum(r["points_per_s"] for r in rows),
+                      "per_process": [r["points_per_s"] for r in rows]}
+        for key in ("compile_s", "wall_s", "process_cpu_s", "cpu_ns_per_point"):
+            values = [r[key] for r in rows if r.get(key) is not None]
+            out[label][key] = sum(values) / len(values) if values else None
+    return out
 
 
 def cache_worker() -> dict:
@@ -723,9 +807,9 @@ def print_table(result: dict) -> None:
             if "error" in r:
                 print(f"  {r['config']:18s} failed: {r['error']}")
             else:
-                print(f"  {r['config']:18s} devices={r['devices']}  is_stable {r['is_stable']['points_per_s']:.3g}"
-                      f"  eigenvalues {r['eigenvalues']['points_per_s']:.3g}"
-                      f"  critical {r['critical']['points_per_s']:.3g}")
+                print(f"  {r['config']:18s} devices={r['devices']}  "
+                      + "  ".join(f"{k} {r[k]['points_per_s']:.3g} ({fmt(r[k].get('cpu_ns_per_point'), '.3g')} ns "
+                                  "CPU a point)" for k in WORKER_CALLS))
         for label, ratio in (result.get("cores_ratio") or {}).items():
             print(f"  all cores / one core, {label}: {ratio:.2f}x")
     if result.get("ceiling"):
@@ -776,10 +860,11 @@ def markdown(result: dict) -> str:
             lines.append(_md_row([API_CALLS[r["kind"]], fmt(1e3 * c["wall_s"], ".2f"), fmt(1e3 * c["caller_cpu_s"], ".2f"),
                                   fmt(1e3 * c["process_cpu_s"], ".2f"), fmt(c["process_cpu_s"] / c["wall_s"], ".2f")]))
     if result.get("cores_experiment"):
-        kernels = ("is_stable", "eigenvalues", "critical")
+        kernels = WORKER_CALLS
         one = next((r for r in result["cores_experiment"] if r["config"] == "one-core" and "error" not in r), None)
         lines += ["", "Public API, steady-state points/s, a fresh process each "
-                  "(in brackets: against the one-core configuration):", "",
+                  "(in brackets: against the one-core configuration; process-per-core: one one-core process "
+                  "a core, side by side, their rates summed):", "",
                   _md_row(["configuration", "devices", *kernels]), _md_row(["---"] * 5)]
         for r in result["cores_experiment"]:
             if "error" in r:
@@ -793,6 +878,18 @@ def markdown(result: dict) -> str:
             rates = result["ceiling"]["points_per_s"]
             lines.append(_md_row([f"ceiling: the kernel alone on the pinned core, x {result['ceiling']['cores']}",
                                   "", *(fmt(rates[kind]) for kind in ("stability", "eigenvalues", "critical"))]))
+        cpu_rows = [r for r in result["cores_experiment"] if "error" not in r
+                    and all(r[k].get("cpu_ns_per_point") is not None for k in kernels)]
+        if cpu_rows:  # results of earlier versions have no CPU clocks
+            lines += ["", "The CPU time a point costs, all the process's threads (medians of the steady calls, "
+                      "ns; in brackets: against the one-core configuration):", "",
+                      _md_row(["configuration", *kernels]), _md_row(["---"] * 4)]
+            base = one if any(r is one for r in cpu_rows) else None
+            for r in cpu_rows:
+                lines.append(_md_row([r["config"], *(
+                    fmt(r[k]["cpu_ns_per_point"]) + ("" if base is None or r is base else
+                                                     f" ({r[k]['cpu_ns_per_point'] / base[k]['cpu_ns_per_point']:.2f}x)")
+                    for k in kernels)]))
     if result.get("cache_experiment"):
         lines += ["", "First call (compile + run) in a fresh process, s:", "",
                   _md_row(["", "is_stable", "critical"]), _md_row(["---"] * 3)]
@@ -821,6 +918,9 @@ def main(argv=None, default_out: str = "bench.json", default_markdown: str | Non
     ap.add_argument("--render", metavar="JSON", help="print the Markdown tables of an earlier run's JSON file "
                     "and exit (runs nothing)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--sync", help=argparse.SUPPRESS)  # a process-per-core worker's barrier folder,
+    ap.add_argument("--rank", type=int, default=0, help=argparse.SUPPRESS)  # its rank
+    ap.add_argument("--ranks", type=int, default=1, help=argparse.SUPPRESS)  # and the workers in all
     ap.add_argument("--cache-worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if not args.min_time >= 0:
@@ -835,7 +935,8 @@ def main(argv=None, default_out: str = "bench.json", default_markdown: str | Non
 def _main(ap: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """:func:`main` after its arguments are parsed."""
     if args.worker:
-        print(json.dumps(worker(args.worker, args.points, args.critical_points, args.reps)))
+        sync = (args.sync, args.rank, args.ranks) if args.sync else None
+        print(json.dumps(worker(args.worker, args.points, args.critical_points, args.reps, sync=sync)))
         return 0
     if args.cache_worker:
         print(json.dumps(cache_worker()))
@@ -873,7 +974,7 @@ def _main(ap: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         if "one-core" in ok:
             result["cores_ratio"] = {
                 f"{kernel} ({cfg})": ok[cfg][kernel]["points_per_s"] / ok["one-core"][kernel]["points_per_s"]
-                for cfg in ("one-device", "device-per-core") if cfg in ok
+                for cfg in ("one-device", "device-per-core", "process-per-core") if cfg in ok
                 for kernel in ("is_stable", "eigenvalues", "critical")
             }
             # what these kernels could reach here: cores x one pinned core, kernel alone, no overhead
