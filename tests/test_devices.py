@@ -260,6 +260,63 @@ def test_dask_workers_get_one_device_each():
 
     assert worker_env("off")[ENV] == "1"  # the workers use the cores, each with one device
     assert worker_env("off", single_thread=False)[ENV] == "1"
+    # and single-threaded ones one thread in XLA's CPU thread pool
+    assert worker_env("off")[devices.THREADS_ENV] == "1"
+    assert devices.THREADS_ENV not in worker_env("off", single_thread=False)
+
+
+# A Dask worker's setup (squealjax.sweep.distributed._worker_setup), then a
+# computation; prints the threads of XLA's CPU pool (named tf_XLAEigen), whether
+# every thread may run on the cores the process started with, and what a second
+# start_backend says.
+POOL_SCRIPT = textwrap.dedent(
+    """
+    import json, os
+    cores = sorted(os.sched_getaffinity(0))
+    from squealjax.sweep.distributed import _worker_setup
+    from squealjax import devices
+    _worker_setup()
+    import jax, jax.numpy as jnp
+    jax.block_until_ready(jnp.ones(1 << 16) * 2.0)
+    tasks = os.listdir("/proc/self/task")
+    names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in tasks]
+    print(json.dumps({"pool": names.count("tf_XLAEigen"), "devices": jax.device_count(),
+                      "cores": len(cores), "again": devices.start_backend(1),
+                      "every_core": all(sorted(os.sched_getaffinity(int(t))) == cores for t in tasks)}))
+    """
+)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs 2 cores or more (Linux CPU affinity)")
+def test_worker_setup_starts_xla_with_the_thread_pool_asked_for():
+    # XLA_FLAGS=--xla_cpu_multi_thread_eigen=false does not shrink jaxlib 0.10's pool;
+    # starting the backend with the affinity narrowed does, and gives it back after
+    def run(extra):
+        env = {k: v for k, v in os.environ.items() if k != devices.THREADS_ENV}
+        env.update({ENV: "1", "SQUEALJAX_COMPILATION_CACHE": "off", **extra})
+        proc = subprocess.run([sys.executable, "-c", POOL_SCRIPT], env=env, capture_output=True, text=True,
+                              check=False, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    default = run({})
+    assert default["pool"] == default["cores"] >= 2  # what JAX starts with: a pool thread a core
+    one = run({devices.THREADS_ENV: "1"})
+    assert one["pool"] == 1 and one["devices"] == 1
+    assert one["every_core"] and default["every_core"]  # no thread is left pinned
+    assert not one["again"]  # the backend runs: nothing more to do
+    bad = subprocess.run([sys.executable, "-c", POOL_SCRIPT], env={**os.environ, devices.THREADS_ENV: "two"},
+                         capture_output=True, text=True, check=False, timeout=300)
+    assert bad.returncode != 0 and "SQUEALJAX_XLA_THREADS='two' is not a positive integer" in bad.stderr
+
+
+def test_start_backend_does_nothing_without_a_thread_count(monkeypatch):
+    # in this process JAX's backend already runs (or the count is unset): False, nothing changed
+    monkeypatch.delenv(devices.THREADS_ENV, raising=False)
+    assert devices.requested_threads() is None and devices.start_backend() is False
+    jax.devices()
+    assert devices.start_backend(1) is False
 
 
 # jaxlib primitives that run LAPACK (batched over XLA's intra-op thread pool)

@@ -47,9 +47,15 @@ ENV = "SQUEALJAX_CPU_DEVICES"
 #: Each chunk in flight holds its outputs (eigenvalues: 4 MB a 65536 points).
 IN_FLIGHT_PER_DEVICE = 4
 
+#: Environment variable: the threads of XLA's CPU thread pool in a process
+#: where squealjax starts JAX's CPU backend itself (:func:`start_backend`;
+#: Dask workers do, and :func:`squealjax.sweep.distributed.worker_env` sets 1
+#: for single-threaded workers).
+THREADS_ENV = "SQUEALJAX_XLA_THREADS"
+
 __all__ = [
-    "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "VECTOR_WIDTH_OPTION", "WIDE_VECTOR_BITS", "compiler_options",
-    "compute_devices", "configure", "usable_cores",
+    "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "THREADS_ENV", "VECTOR_WIDTH_OPTION", "WIDE_VECTOR_BITS",
+    "compiler_options", "compute_devices", "configure", "requested_threads", "start_backend", "usable_cores",
 ]
 
 
@@ -100,6 +106,81 @@ def requested_devices() -> int | None:
             f"(e.g. {ENV}=1 for a single device), or unset it for one per core"
         )
     return n
+
+
+def requested_threads() -> int | None:
+    """The thread count asked for by :data:`THREADS_ENV`, or None if it is unset."""
+    raw = os.environ.get(THREADS_ENV, "").strip()
+    if not raw:
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise SquealjaxError(
+            f"{THREADS_ENV}={raw!r} is not a positive integer; set it to the threads of XLA's CPU thread pool "
+            f"(e.g. {THREADS_ENV}=1 for a worker process that is to use one core), or unset it"
+        )
+    return n
+
+
+def _backend_running() -> bool:
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # noqa: BLE001  (a JAX without it: start_backend then changes what it can)
+        return False
+
+
+def start_backend(threads: int | None = None) -> bool:
+    """Start JAX's CPU backend now, with ``threads`` threads in XLA's CPU
+    thread pool (default: :func:`requested_threads`; None there too: as
+    JAX would start it).
+
+    XLA sizes that pool, and the number of parallel tasks it splits each
+    compiled loop into, by the CPU affinity of the thread that starts the
+    backend; its own flags for it (``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false
+    intra_op_parallelism_threads=1``) change neither in jaxlib 0.10 (checked:
+    2 pool threads and loops split in two on 2 cores either way). So the
+    calling thread's affinity is narrowed to ``threads`` of its cores while
+    the backend starts, and then given back, to it and to every thread
+    started meanwhile (the pool's among them): the process may still run on
+    every core. Measured on 2 cores, two single-device processes side by
+    side (Dask workers): critical speeds 80.5 -> 74.0 ms, eigenvalues 42.0
+    -> 38.7 ms a call of 2^20 points each, as fast as two processes pinned
+    to a core each (73.9 / 38.8 ms).
+
+    Returns True where the pool got ``threads`` threads, False where
+    nothing was done: no thread count asked for, the backend already
+    running (e.g. some JAX computation ran first), or no CPU affinity to
+    narrow (not Linux).
+    """
+    if threads is None:
+        threads = requested_threads()
+    if threads is None or _backend_running():
+        return False
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+        before = set(os.listdir("/proc/self/task"))
+    except (AttributeError, OSError):  # not Linux
+        return False
+    if threads >= len(cores):
+        jax.devices()
+        return True
+    os.sched_setaffinity(0, cores[:threads])
+    try:
+        jax.devices()
+    finally:
+        os.sched_setaffinity(0, cores)
+        # threads started meanwhile (XLA's pool, JAX's) inherited the narrowed affinity
+        for tid in set(os.listdir("/proc/self/task")) - before:
+            try:
+                os.sched_setaffinity(int(tid), cores)
+            except OSError:  # a thread that has ended since
+                pass
+    return True
 
 
 def configure() -> int | None:

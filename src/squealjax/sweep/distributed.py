@@ -30,8 +30,9 @@ workers, default 3, is given up as a likely out-of-memory crash), and every
 chunk is a pure function of the spec, so the file is identical.
 
 Workers are processes started with ``spawn`` (never forked from a process that
-has imported JAX), one thread each, with XLA's intra-op thread pool limited to
-one thread (:func:`worker_env`), and they share JAX's persistent compilation
+has imported JAX), one thread each, with XLA's CPU thread pool limited to one
+thread (:func:`worker_env` asks for it, the worker's first task starts JAX's
+backend so: :func:`squealjax.devices.start_backend`), and they share JAX's persistent compilation
 cache (``$SQUEALJAX_COMPILATION_CACHE``, default ``~/.cache/squealjax/jax``),
 so each kernel shape compiles once per cache, not once per worker.
 
@@ -62,7 +63,6 @@ from squealjax.sweep.spec import SweepSpec
 INSTALL_HINT = "pip install 'squealjax[distributed]'"
 DEFAULT_CONNECT_TIMEOUT = 5.0  # seconds to reach a scheduler before giving up
 CACHE_ENV = compilation_cache.CACHE_ENV  # "off" disables the persistent cache on workers
-SINGLE_THREAD_XLA_FLAGS = ("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
 
 
 def _import_distributed():
@@ -84,8 +84,10 @@ def _import_distributed():
 def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> dict[str, str]:
     """Environment for squealjax worker processes (``LocalCluster(env=...)``).
 
-    ``XLA_FLAGS`` limits XLA's CPU kernels to one intra-op thread (one
-    worker = one core) unless ``single_thread`` is False;
+    Unless ``single_thread`` is False, ``SQUEALJAX_XLA_THREADS=1`` limits
+    XLA's CPU thread pool to one thread (one worker = one core: the worker's
+    first task starts JAX's backend so, :func:`squealjax.devices.start_backend`)
+    and ``OMP/OPENBLAS/MKL_NUM_THREADS=1`` the BLAS libraries';
     ``SQUEALJAX_CPU_DEVICES=1`` gives each worker one CPU device (Dask's
     workers and threads already use the cores; see :mod:`squealjax.devices`);
     ``SQUEALJAX_COMPILATION_CACHE`` points every worker at the same
@@ -96,11 +98,7 @@ def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> d
     env[CACHE_ENV] = cache if cache is not None else "off"
     env[devices.ENV] = "1"
     if single_thread:
-        flags = os.environ.get("XLA_FLAGS", "").split()
-        for flag in SINGLE_THREAD_XLA_FLAGS:
-            if not any(f.split("=")[0] == flag.split("=")[0] for f in flags):
-                flags.append(flag)
-        env["XLA_FLAGS"] = " ".join(flags)
+        env[devices.THREADS_ENV] = "1"
         for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[name] = "1"
     return env
@@ -110,11 +108,19 @@ _SETUP_DONE = False
 
 
 def _worker_setup() -> None:
-    """Once per worker process: point JAX at the shared persistent compilation
-    cache (unless the worker was configured otherwise), before anything compiles."""
+    """Once per worker process, before anything runs: start JAX's CPU
+    backend with the thread pool ``SQUEALJAX_XLA_THREADS`` asks for (where
+    set: :func:`worker_env`), and point JAX at the shared persistent
+    compilation cache (unless the worker was configured otherwise)."""
     global _SETUP_DONE
     if _SETUP_DONE:
         return
+    threads = devices.requested_threads()
+    if threads is not None and not devices.start_backend(threads):
+        logging.getLogger(__name__).warning(
+            "%s=%d has no effect on this worker (pid %d): JAX's CPU backend was already running (started by a "
+            "preload module?), or this platform has no CPU affinity; XLA's thread pool keeps its size",
+            devices.THREADS_ENV, threads, os.getpid())
     compilation_cache.enable()
     _SETUP_DONE = True
 
