@@ -91,9 +91,11 @@ def usable_cores() -> int:
     return min(cores, quota) if quota else cores
 
 
-def requested_devices() -> int | None:
-    """The device count asked for by :data:`ENV`, or None if it is unset."""
-    raw = os.environ.get(ENV, "").strip()
+def _positive_count(name: str, what: str) -> int | None:
+    """The positive integer in environment variable ``name``, None if it is
+    unset; a SquealjaxError saying what to set (``what``: its meaning) if it
+    is anything else."""
+    raw = os.environ.get(name, "").strip()
     if not raw:
         return None
     try:
@@ -101,28 +103,20 @@ def requested_devices() -> int | None:
     except ValueError:
         n = 0
     if n < 1:
-        raise SquealjaxError(
-            f"{ENV}={raw!r} is not a positive integer; set it to the number of CPU devices "
-            f"(e.g. {ENV}=1 for a single device), or unset it for one per core"
-        )
+        raise SquealjaxError(f"{name}={raw!r} is not a positive integer; set it to {what}")
     return n
+
+
+def requested_devices() -> int | None:
+    """The device count asked for by :data:`ENV`, or None if it is unset."""
+    return _positive_count(ENV, f"the number of CPU devices (e.g. {ENV}=1 for a single device), "
+                                "or unset it for one per core")
 
 
 def requested_threads() -> int | None:
     """The thread count asked for by :data:`THREADS_ENV`, or None if it is unset."""
-    raw = os.environ.get(THREADS_ENV, "").strip()
-    if not raw:
-        return None
-    try:
-        n = int(raw)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise SquealjaxError(
-            f"{THREADS_ENV}={raw!r} is not a positive integer; set it to the threads of XLA's CPU thread pool "
-            f"(e.g. {THREADS_ENV}=1 for a worker process that is to use one core), or unset it"
-        )
-    return n
+    return _positive_count(THREADS_ENV, f"the threads of XLA's CPU thread pool (e.g. {THREADS_ENV}=1 for a "
+                                        "worker process that is to use one core), or unset it")
 
 
 def _backend_running() -> bool:
