@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -193,7 +196,9 @@ def test_bench_side_by_side_workers_meet_at_barriers_and_sum_their_rates(tmp_pat
     monkeypatch.setattr(benchmark, "MIN_STEADY_S", 0.0)
     out = benchmark.worker("process-per-core", 2048, 256, reps=1, sync=(str(tmp_path), 0, 1))
     assert all(out[call]["points_per_s"] > 0 for call in benchmark.WORKER_CALLS)
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{c}.0" for c in benchmark.WORKER_CALLS)
+    # each call's barrier before its steady calls and after them
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{c}{done}.0" for c in benchmark.WORKER_CALLS
+                                                                for done in ("", ".done"))
     with pytest.raises(RuntimeError, match=r"workers \[1\] did not reach 'critical' within 0.05 s"):
         benchmark.barrier(tmp_path, "critical", 0, 2, timeout=0.05)
 
@@ -214,6 +219,42 @@ def test_bench_side_by_side_workers_meet_at_barriers_and_sum_their_rates(tmp_pat
                                "cores_experiment": [one, both]})
     assert "| process-per-core | 2 | 400 (2.00x) | 400 (2.00x) | 400 (2.00x) |" in text
     assert "| process-per-core | 20 (2.00x) | 20 (2.00x) | 20 (2.00x) |" in text
+
+
+# Stands in for the benchmark's worker module in process-per-core runs: rank 1
+# fails at once where FAIL is set, every other rank waits at a barrier and
+# prints a worker result.
+FAKE_WORKER = """
+import json, os, sys
+from squealjax import benchmark
+args = sys.argv[1:]
+sync, rank, ranks = args[args.index("--sync") + 1], int(args[args.index("--rank") + 1]), int(args[args.index("--ranks") + 1])
+if os.environ.get("FAIL") and rank == 1:
+    sys.exit("boom: rank 1 could not start")
+benchmark.barrier(sync, "start", rank, ranks, timeout=60)
+print(json.dumps({"config": "process-per-core", "devices": 1, **{c: {"points_per_s": 10.0 + rank}
+                                                                   for c in benchmark.WORKER_CALLS}}))
+"""
+
+
+@pytest.mark.skipif(shutil.which("taskset") is None or not hasattr(os, "sched_getaffinity")
+                    or len(os.sched_getaffinity(0)) < 2, reason="needs taskset and 2 cores")
+def test_bench_side_by_side_launcher_collects_the_ranks_and_reports_the_one_that_failed(tmp_path, monkeypatch):
+    from squealjax import benchmark
+
+    script = tmp_path / "fake_worker.py"
+    script.write_text(FAKE_WORKER)
+    monkeypatch.setattr(benchmark, "_SELF", [sys.executable, str(script)])
+    out = benchmark.run_worker("process-per-core", 1024, 256)
+    assert "error" not in out, out
+    ranks = len(out["is_stable"]["per_process"])
+    assert out["processes"] == ranks >= 2 and out["is_stable"]["points_per_s"] == sum(10.0 + r for r in range(ranks))
+    # a rank that dies stops the others, which would wait for it at the barrier, and is the one reported
+    monkeypatch.setenv("FAIL", "1")
+    t0 = time.perf_counter()
+    out = benchmark.run_worker("process-per-core", 1024, 256)
+    assert out["error"] == ["rank 1: boom: rank 1 could not start"]
+    assert time.perf_counter() - t0 < 30
 
 
 def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():

@@ -280,7 +280,7 @@ POOL_SCRIPT = textwrap.dedent(
     jax.block_until_ready(jnp.ones(1 << 16) * 2.0)
     tasks = os.listdir("/proc/self/task")
     names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in tasks]
-    print(json.dumps({"pool": names.count("tf_XLAEigen"), "devices": jax.device_count(),
+    print(json.dumps({"pool": names.count(devices.POOL_THREAD_NAME), "devices": jax.device_count(),
                       "cores": len(cores), "again": devices.start_backend(1),
                       "every_core": all(sorted(os.sched_getaffinity(int(t))) == cores for t in tasks)}))
     """
@@ -298,14 +298,18 @@ def test_worker_setup_starts_xla_with_the_thread_pool_asked_for():
         proc = subprocess.run([sys.executable, "-c", POOL_SCRIPT], env=env, capture_output=True, text=True,
                               check=False, timeout=300)
         assert proc.returncode == 0, proc.stderr
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        return {**json.loads(proc.stdout.strip().splitlines()[-1]), "stderr": proc.stderr}
 
     default = run({})
     assert default["pool"] == default["cores"] >= 2  # what JAX starts with: a pool thread a core
     one = run({devices.THREADS_ENV: "1"})
-    assert one["pool"] == 1 and one["devices"] == 1
+    assert one["pool"] == 1 and one["devices"] == 1 and "has no effect" not in one["stderr"]
     assert one["every_core"] and default["every_core"]  # no thread is left pinned
     assert not one["again"]  # the backend runs: nothing more to do
+    # XLA gives each CPU device a pool thread whatever the affinity: the worker says so
+    two = run({devices.THREADS_ENV: "1", ENV: "2"})
+    assert two["pool"] == two["devices"] == 2 and two["every_core"]
+    assert "SQUEALJAX_XLA_THREADS=1 has no effect" in two["stderr"] and "SQUEALJAX_CPU_DEVICES=1" in two["stderr"]
     bad = subprocess.run([sys.executable, "-c", POOL_SCRIPT], env={**os.environ, devices.THREADS_ENV: "two"},
                          capture_output=True, text=True, check=False, timeout=300)
     assert bad.returncode != 0 and "SQUEALJAX_XLA_THREADS='two' is not a positive integer" in bad.stderr

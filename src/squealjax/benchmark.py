@@ -34,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -562,9 +563,11 @@ WORKER_CALLS = ("is_stable", "eigenvalues", "critical")
 BARRIER_TIMEOUT_S = 900.0
 
 
-def barrier(folder: str | Path, label: str, rank: int, ranks: int, timeout: float | None = None) -> None:
+def barrier(folder: str | Path, label: str, rank: int, ranks: int, timeout: float | None = None,
+            busy: Callable[[], object] | None = None) -> None:
     """Wait until all ``ranks`` workers sharing ``folder`` have reached
-    ``label`` (each leaves a file ``label.rank``); raises RuntimeError after
+    ``label`` (each leaves a file ``label.rank``), calling ``busy`` over and
+    over meanwhile where given (else sleeping); raises RuntimeError after
     ``timeout`` seconds (default :data:`BARRIER_TIMEOUT_S`)."""
     folder = Path(folder)
     timeout = BARRIER_TIMEOUT_S if timeout is None else timeout
@@ -577,7 +580,10 @@ def barrier(folder: str | Path, label: str, rank: int, ranks: int, timeout: floa
         if time.monotonic() > deadline:
             raise RuntimeError(f"side-by-side worker {rank}: workers {missing} did not reach {label!r} "
                                f"within {timeout:g} s")
-        time.sleep(0.001)
+        if busy is None:
+            time.sleep(0.001)
+        else:
+            busy()
 
 
 def worker(config: str, n: int, n_crit: int, reps: int = 3, sync: tuple[str, int, int] | None = None) -> dict:
@@ -588,7 +594,9 @@ def worker(config: str, n: int, n_crit: int, reps: int = 3, sync: tuple[str, int
 
     ``sync``: ``(folder, rank, ranks)`` of a process-per-core worker: each
     call runs once (compiling) and then waits at a :func:`barrier` until the
-    other workers are there too, so that their steady calls run side by side."""
+    other workers are there too, and after its steady calls it goes on
+    calling until they are all done with theirs, so that every timed call
+    runs beside the others' (none beside an idle core)."""
     import jax
 
     import squealjax as sj
@@ -612,6 +620,7 @@ def worker(config: str, n: int, n_crit: int, reps: int = 3, sync: tuple[str, int
             first = time.perf_counter() - t0
             barrier(sync[0], label, sync[1], sync[2])
             _, _, best = timed(call, reps, cpu=cpu)
+            barrier(sync[0], f"{label}.done", sync[1], sync[2], busy=call)
         out[label] = {"points_per_s": count / best, "compile_s": max(first - best, 0.0),
                       "wall_s": cpu.get("wall_s"), "process_cpu_s": cpu.get("process_cpu_s"),
                       "cpu_ns_per_point": None if not cpu else 1e9 * cpu["process_cpu_s"] / count}
@@ -636,22 +645,48 @@ def run_worker(config: str, n: int, n_crit: int) -> dict:
         cores = sorted(os.sched_getaffinity(0))[: usable_cores()]
         if len(cores) < 2:
             return {"config": config, "error": [f"needs 2 cores or more, {len(cores)} usable"]}
-        with tempfile.TemporaryDirectory() as sync:
-            procs = [subprocess.Popen(["taskset", "-c", str(core)] + cmd + ["--sync", sync, "--rank", str(rank),
-                                                                            "--ranks", str(len(cores))],
-                                      env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                     for rank, core in enumerate(cores)]
-            outputs = [p.communicate() for p in procs]
-        failed = [err for p, (_, err) in zip(procs, outputs) if p.returncode != 0]
-        if failed:
-            return {"config": config, "error": failed[0].strip().splitlines()[-1:] or ["failed"]}
-        return side_by_side(config, [json.loads(out.strip().splitlines()[-1]) for out, _ in outputs])
+        return _run_side_by_side(config, cmd, env, cores)
     if cfg.get("taskset"):
         cmd = ["taskset", "-c", cfg["taskset"]] + cmd
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         return {"config": config, "error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _run_side_by_side(config: str, cmd: list[str], env: dict, cores: list[int]) -> dict:
+    """:func:`run_worker` of a ``per_core`` configuration: ``cmd`` once a
+    core, pinned there, the ranks' barriers in one temporary folder. Their
+    output goes to files there (no pipe fills up unread), and the first rank
+    to fail stops the others (which would wait for it at their next barrier)
+    and is the one reported."""
+    with tempfile.TemporaryDirectory() as sync:
+        folder, procs = Path(sync), []
+        try:
+            for rank, core in enumerate(cores):
+                with open(folder / f"out.{rank}", "w") as out, open(folder / f"err.{rank}", "w") as err:
+                    procs.append(subprocess.Popen(
+                        ["taskset", "-c", str(core)] + cmd + ["--sync", sync, "--rank", str(rank),
+                                                              "--ranks", str(len(cores))],
+                        env=env, stdout=out, stderr=err))
+            while True:
+                codes = [p.poll() for p in procs]  # every one polled (any() would stop at the first running)
+                if None not in codes or any(codes):
+                    break
+                time.sleep(0.05)
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                p.wait()
+        failed = [rank for rank, p in enumerate(procs) if p.returncode != 0]
+        if failed:
+            first = min(failed, key=lambda rank: (procs[rank].returncode < 0, rank))  # killed ones last
+            lines = (folder / f"err.{first}").read_text().strip().splitlines()[-1:] or ["failed"]
+            return {"config": config, "error": [f"rank {first}: " + lines[0]]}
+        results = [json.loads((folder / f"out.{rank}").read_text().strip().splitlines()[-1])
+                   for rank in range(len(procs))]
+    return side_by_side(config, results)
 
 
 def side_by_side(config: str, results: list[dict]) -> dict:

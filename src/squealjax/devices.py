@@ -54,7 +54,7 @@ IN_FLIGHT_PER_DEVICE = 4
 THREADS_ENV = "SQUEALJAX_XLA_THREADS"
 
 __all__ = [
-    "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "THREADS_ENV", "VECTOR_WIDTH_OPTION", "WIDE_VECTOR_BITS",
+    "ENV", "IN_FLIGHT_PER_DEVICE", "MAX_DEFAULT_DEVICES", "POOL_THREAD_NAME", "THREADS_ENV", "VECTOR_WIDTH_OPTION", "WIDE_VECTOR_BITS",
     "compiler_options", "compute_devices", "configure", "requested_threads", "start_backend", "usable_cores",
 ]
 
@@ -119,13 +119,53 @@ def requested_threads() -> int | None:
                                         "worker process that is to use one core), or unset it")
 
 
+#: The name XLA's CPU thread pool gives its threads (``/proc/self/task/*/comm``).
+POOL_THREAD_NAME = "tf_XLAEigen"
+
+
+def _pool_threads() -> int | None:
+    """The threads of XLA's CPU pool in this process, by name; None where
+    threads cannot be listed (not Linux)."""
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return None
+    count = 0
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                count += f.read().strip() == POOL_THREAD_NAME
+        except OSError:  # a thread that has ended since
+            pass
+    return count
+
+
 def _backend_running() -> bool:
     try:
         from jax._src import xla_bridge
 
         return bool(xla_bridge.backends_are_initialized())
-    except Exception:  # noqa: BLE001  (a JAX without it: start_backend then changes what it can)
-        return False
+    except Exception:  # noqa: BLE001  (a JAX without it: its pool's threads tell)
+        return bool(_pool_threads())
+
+
+def _new_threads_back(before: set[str], cores: list[int]) -> None:
+    """Give every thread not in ``before`` the affinity ``cores``, until no
+    new one turns up (a narrowed thread may have started another meanwhile)."""
+    done: set[str] = set()
+    while True:
+        try:
+            new = set(os.listdir("/proc/self/task")) - before - done
+        except OSError:
+            return
+        if not new:
+            return
+        for tid in new:
+            try:
+                os.sched_setaffinity(int(tid), cores)
+            except OSError:  # a thread that has ended since
+                pass
+        done |= new
 
 
 def start_backend(threads: int | None = None) -> bool:
@@ -135,7 +175,10 @@ def start_backend(threads: int | None = None) -> bool:
 
     XLA sizes that pool, and the number of parallel tasks it splits each
     compiled loop into, by the CPU affinity of the thread that starts the
-    backend; its own flags for it (``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false
+    backend, but gives the pool at least a thread per CPU device (measured:
+    with the affinity narrowed to one core, 1, 2, 3 and 4 devices got 1, 2,
+    3 and 4 pool threads); its own flags for it
+    (``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false
     intra_op_parallelism_threads=1``) change neither in jaxlib 0.10 (checked:
     2 pool threads and loops split in two on 2 cores either way). So the
     calling thread's affinity is narrowed to ``threads`` of its cores while
@@ -146,10 +189,12 @@ def start_backend(threads: int | None = None) -> bool:
     -> 38.7 ms a call of 2^20 points each, as fast as two processes pinned
     to a core each (73.9 / 38.8 ms).
 
-    Returns True where the pool got ``threads`` threads, False where
-    nothing was done: no thread count asked for, the backend already
-    running (e.g. some JAX computation ran first), or no CPU affinity to
-    narrow (not Linux).
+    Returns True where the backend was started so and its pool has
+    ``threads`` threads, or all the cores there are where ``threads`` is
+    more; False where it was not started so (no thread count asked for, the
+    backend already running, e.g. after some JAX computation, no CPU
+    affinity to narrow: not Linux) or the pool came out larger (more CPU
+    devices than ``threads``: ``SQUEALJAX_CPU_DEVICES``).
     """
     if threads is None:
         threads = requested_threads()
@@ -160,21 +205,20 @@ def start_backend(threads: int | None = None) -> bool:
         before = set(os.listdir("/proc/self/task"))
     except (AttributeError, OSError):  # not Linux
         return False
-    if threads >= len(cores):
-        jax.devices()
-        return True
-    os.sched_setaffinity(0, cores[:threads])
+    narrowed = cores[: min(threads, len(cores))]
+    if len(narrowed) < len(cores):
+        os.sched_setaffinity(0, narrowed)
     try:
         jax.devices()
     finally:
-        os.sched_setaffinity(0, cores)
-        # threads started meanwhile (XLA's pool, JAX's) inherited the narrowed affinity
-        for tid in set(os.listdir("/proc/self/task")) - before:
+        if len(narrowed) < len(cores):
             try:
-                os.sched_setaffinity(int(tid), cores)
-            except OSError:  # a thread that has ended since
-                pass
-    return True
+                os.sched_setaffinity(0, cores)
+            finally:
+                # threads started meanwhile (XLA's pool, JAX's) inherited the narrowed affinity
+                _new_threads_back(before, cores)
+    pool = _pool_threads()
+    return pool is None or pool <= len(narrowed)
 
 
 def configure() -> int | None:

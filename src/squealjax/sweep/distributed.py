@@ -46,6 +46,7 @@ import contextlib
 import functools
 import logging
 import os
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -105,6 +106,7 @@ def worker_env(cache_dir: str | None = None, *, single_thread: bool = True) -> d
 
 
 _SETUP_DONE = False
+_SETUP_LOCK = threading.Lock()  # a worker of several threads starts tasks at once
 
 
 def _worker_setup() -> None:
@@ -113,16 +115,18 @@ def _worker_setup() -> None:
     set: :func:`worker_env`), and point JAX at the shared persistent
     compilation cache (unless the worker was configured otherwise)."""
     global _SETUP_DONE
-    if _SETUP_DONE:
-        return
-    threads = devices.requested_threads()
-    if threads is not None and not devices.start_backend(threads):
-        logging.getLogger(__name__).warning(
-            "%s=%d has no effect on this worker (pid %d): JAX's CPU backend was already running (started by a "
-            "preload module?), or this platform has no CPU affinity; XLA's thread pool keeps its size",
-            devices.THREADS_ENV, threads, os.getpid())
-    compilation_cache.enable()
-    _SETUP_DONE = True
+    with _SETUP_LOCK:
+        if _SETUP_DONE:
+            return
+        threads = devices.requested_threads()
+        if threads is not None and not devices.start_backend(threads):
+            logging.getLogger(__name__).warning(
+                "%s=%d has no effect on this worker (pid %d): JAX's CPU backend was already running (started "
+                "by a preload module?), it has more CPU devices than that (set %s=1), or this platform has no "
+                "CPU affinity; XLA's thread pool keeps its size", devices.THREADS_ENV, threads, os.getpid(),
+                devices.ENV)
+        compilation_cache.enable()
+        _SETUP_DONE = True
 
 
 def _model_missing(spec_text: str) -> bool:
