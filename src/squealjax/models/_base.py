@@ -49,15 +49,11 @@ def _bound_key(bound: float, included: bool, upper: bool) -> np.int64:
     both in or leaves both out."""
     if math.isinf(bound):
         return np.int64(_scalar_key(math.copysign(_FLOAT64_MAX, bound)))
-    if bound == 0.0:
-        lowest, highest = _scalar_key(-0.0), _scalar_key(0.0)  # -1, 0
-        if upper:
-            return np.int64(highest if included else lowest - 1)
-        return np.int64(lowest if included else highest + 1)
-    key = _scalar_key(bound)
+    # the lowest and highest key of the bound's value: two for zero (-1, 0), else one
+    lowest, highest = (_scalar_key(-0.0), _scalar_key(0.0)) if bound == 0.0 else (_scalar_key(bound),) * 2
     if upper:
-        return np.int64(key if included else key - 1)
-    return np.int64(key if included else key + 1)
+        return np.int64(highest if included else lowest - 1)
+    return np.int64(lowest if included else highest + 1)
 
 
 @dataclass(frozen=True)
