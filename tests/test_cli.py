@@ -286,6 +286,13 @@ def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():
     # the medians of the steady calls' clocks: a sleeping call takes its wall time, not CPU time
     assert cpu["wall_s"] >= 0.02 and 0 <= cpu["caller_cpu_s"] <= cpu["process_cpu_s"]
     assert cpu["caller_cpu_s"] < 0.5 * cpu["wall_s"]
+    # one microsecond-short call at a time: the caller's CPU must never read
+    # above the process's (with the clocks read side by side, about one call
+    # in a hundred did, and CI failed on it)
+    fn, calls = counter()
+    for _ in range(3000):
+        benchmark.timed(fn, 1, min_time=0.0, cpu=cpu)
+        assert 0 <= cpu["caller_cpu_s"] <= cpu["process_cpu_s"], cpu
     fn, calls = counter()
     _, first, best = benchmark.timed(fn, 0, min_time=1e9)
     assert len(calls) == 1 and best == first

@@ -120,11 +120,16 @@ def timed(fn, reps: int, min_time: float | None = None, cpu: dict | None = None)
     best = first if reps == 0 else math.inf
     done, spent, calls = 0, 0.0, []
     while reps and (done < reps or spent < min_time) and done < max(reps, MAX_REPS):
-        c0, p0 = time.thread_time(), time.process_time()
+        # the process's window encloses the thread's, so a call's caller CPU
+        # never reads above its process CPU (read side by side, it did by a
+        # few microseconds on short calls; medians keep a per-call order)
+        p0 = time.process_time()
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         out = fn()
         dt = time.perf_counter() - t0
-        calls.append((dt, time.thread_time() - c0, time.process_time() - p0))
+        c1 = time.thread_time()
+        calls.append((dt, c1 - c0, time.process_time() - p0))
         best, done, spent = min(best, dt), done + 1, spent + dt
     if cpu is not None and calls:
         cpu.update(zip(("wall_s", "caller_cpu_s", "process_cpu_s"), (float(x) for x in np.median(calls, axis=0))))
