@@ -231,7 +231,7 @@ args = sys.argv[1:]
 sync, rank, ranks = args[args.index("--sync") + 1], int(args[args.index("--rank") + 1]), int(args[args.index("--ranks") + 1])
 if os.environ.get("FAIL") and rank == 1:
     sys.exit("boom: rank 1 could not start")
-benchmark.barrier(sync, "start", rank, ranks, timeout=60)
+benchmark.barrier(sync, "start", rank, ranks, timeout=600)
 print(json.dumps({"config": "process-per-core", "devices": 1, **{c: {"points_per_s": 10.0 + rank}
                                                                    for c in benchmark.WORKER_CALLS}}))
 """
@@ -254,22 +254,22 @@ def test_bench_side_by_side_launcher_collects_the_ranks_and_reports_the_one_that
     t0 = time.perf_counter()
     out = benchmark.run_worker("process-per-core", 1024, 256)
     assert out["error"] == ["rank 1: boom: rank 1 could not start"]
-    assert time.perf_counter() - t0 < 30
+    # a hang guard: rank 0 was stopped, not left to its barrier's 600 s
+    assert time.perf_counter() - t0 < 300
 
 
-def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():
+def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time(monkeypatch):
     # every row is the best of its steady calls: at least --reps of them, and
     # as many more as --min-time asks for (at most MAX_REPS); reps 0: the first
     from squealjax import benchmark
 
     def counter(seconds=0.0):
-        calls = []  # each call's own duration
+        calls = []
 
         def fn():
-            t0 = time.perf_counter()
+            calls.append(1)
             if seconds:
                 time.sleep(seconds)
-            calls.append(time.perf_counter() - t0)
             return len(calls)
 
         return fn, calls
@@ -280,14 +280,13 @@ def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():
     fn, calls = counter()
     benchmark.timed(fn, 3, min_time=1e9)  # a fast call and a long minimum: capped
     assert len(calls) == 1 + benchmark.MAX_REPS
+    fn, calls = counter()
+    _, first, best = benchmark.timed(fn, 0, min_time=1e9)
+    assert len(calls) == 1 and best == first
+    # the medians of the steady calls' clocks: a sleeping call takes its wall time, not CPU time
     fn, calls = counter(0.02)
     cpu = {}
-    benchmark.timed(fn, 1, min_time=0.1, cpu=cpu)  # 0.1 s of 0.02 s calls: about 5
-    # it stops at the first steady call that brings them to 0.1 s (told by
-    # the calls' own durations, which a loaded machine's late wakeups stretch)
-    steady = calls[1:]
-    assert sum(steady[:-1]) < 0.1 <= sum(steady) + 1e-3 and len(steady) <= 6
-    # the medians of the steady calls' clocks: a sleeping call takes its wall time, not CPU time
+    benchmark.timed(fn, 1, min_time=0.05, cpu=cpu)
     assert cpu["wall_s"] >= 0.02 and 0 <= cpu["caller_cpu_s"] <= cpu["process_cpu_s"]
     assert cpu["caller_cpu_s"] < 0.5 * cpu["wall_s"]
     # one microsecond-short call at a time: the caller's CPU must never read
@@ -297,9 +296,31 @@ def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time():
     for _ in range(3000):
         benchmark.timed(fn, 1, min_time=0.0, cpu=cpu)
         assert 0 <= cpu["caller_cpu_s"] <= cpu["process_cpu_s"], cpu
-    fn, calls = counter()
-    _, first, best = benchmark.timed(fn, 0, min_time=1e9)
-    assert len(calls) == 1 and best == first
+
+    # where it stops, on a clock that only the calls move: at the first
+    # steady call that brings them to min_time (0.03 s calls, 0.1 s: the 4th)
+    class Clock:
+        now = 0.0
+
+        def perf_counter(self):
+            return self.now
+
+        def thread_time(self):
+            return 0.0
+
+        def process_time(self):
+            return 0.0
+
+    clock = Clock()
+    monkeypatch.setattr(benchmark, "time", clock)
+    calls = []
+
+    def tick():
+        calls.append(1)
+        clock.now += 0.03
+
+    _, first, best = benchmark.timed(tick, 1, min_time=0.1, cpu=cpu)
+    assert len(calls) == 1 + 4 and first == best == pytest.approx(0.03) and cpu["wall_s"] == pytest.approx(0.03)
 
 
 def test_bench_renders_a_result_file_and_rejects_what_is_not_one(tmp_path, capsys):

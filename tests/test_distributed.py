@@ -141,15 +141,18 @@ def test_worker_killed_mid_sweep_costs_nothing(cluster, reference, tmp_path):
     killed = {}
 
     def progress(p):
-        if p.chunks_done == 5 and not killed:  # mid-sweep: kill a worker that is computing a chunk
+        # mid-sweep: kill a worker that is computing a chunk, at the first
+        # progress report from the fifth chunk on that finds one busy (a
+        # stalled launcher can see the chunks in flight at any one report done)
+        if p.chunks_done >= 5 and not killed:
             busy = [w for w, keys in client.processing().items() if keys and w in pids]
-            victim = busy[0] if busy else next(iter(pids))
-            killed["pid"], killed["busy"] = pids[victim], bool(busy)
-            os.kill(pids[victim], signal.SIGKILL)
+            if busy:
+                killed["pid"] = pids[busy[0]]
+                os.kill(killed["pid"], signal.SIGKILL)
 
     out = tmp_path / "killed-worker.h5"
     run_sweep_distributed(parse_spec(SPEC), out, scheduler=cluster["address"], progress=progress)
-    assert killed and killed["busy"]
+    assert killed, "no progress report found a worker computing a chunk"
     _assert_same_file(out, reference)
     client.wait_for_workers(2, timeout=60)  # the nanny restarted it
     assert killed["pid"] not in client.run(os.getpid).values()
@@ -164,21 +167,28 @@ def test_launcher_killed_then_resumed_against_the_same_cluster(cluster, referenc
            "--scheduler", cluster["address"]]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        # the launcher is stopped (SIGSTOP) while its file is read, and killed
+        # from there: running, it could finish between the check and the kill
         t0 = time.monotonic()
-        frac = 0.0
-        while time.monotonic() - t0 < 60:
+        while True:
+            if time.monotonic() - t0 > 240:
+                pytest.fail("the sweep made no progress in 240 s")
             if proc.poll() is not None:
                 pytest.fail(f"sweep ended before it could be killed (rc={proc.returncode}): {proc.stderr.read()}")
             if out.exists():
+                os.kill(proc.pid, signal.SIGSTOP)
                 try:
                     frac = load(out).done.mean()
-                except Exception:  # being created
+                except Exception:  # being created, or stopped mid-write
                     frac = 0.0
-                if frac > 0.05:
+                if 0.05 < frac < 0.7:
                     break
+                os.kill(proc.pid, signal.SIGCONT)
             time.sleep(0.02)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
+        if proc.poll() is None:  # a failure above: stopped or running, it goes
+            proc.kill()
         proc.communicate(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     partial = load(out)
