@@ -37,6 +37,9 @@ CRITICAL = ("critical", "vonwagner", "--over", "Omega", "--lo", "1", "--hi", "10
 
 
 def _run(env, *args):
+    # JAX's own cache folder, where the environment sets one, would be kept
+    # by compilation_cache.enable and could hold this program already
+    env = {k: v for k, v in env.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     out = subprocess.run([sys.executable, "-c", SCRIPT, *args], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     line = [x for x in out.stdout.splitlines() if x.startswith("EVENTS ")][-1]
