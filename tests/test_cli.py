@@ -298,7 +298,8 @@ def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time(monkeypatch):
         assert 0 <= cpu["caller_cpu_s"] <= cpu["process_cpu_s"], cpu
 
     # where it stops, on a clock that only the calls move: at the first
-    # steady call that brings them to min_time (0.03 s calls, 0.1 s: the 4th)
+    # steady call that brings them to min_time (0.25 s calls, exact in binary,
+    # and 1 s: the 4th, which reaches it exactly; a `<=` would take a 5th)
     class Clock:
         now = 0.0
 
@@ -317,10 +318,10 @@ def test_bench_timing_repeats_fast_calls_up_to_its_minimum_time(monkeypatch):
 
     def tick():
         calls.append(1)
-        clock.now += 0.03
+        clock.now += 0.25
 
-    _, first, best = benchmark.timed(tick, 1, min_time=0.1, cpu=cpu)
-    assert len(calls) == 1 + 4 and first == best == pytest.approx(0.03) and cpu["wall_s"] == pytest.approx(0.03)
+    _, first, best = benchmark.timed(tick, 1, min_time=1.0, cpu=cpu)
+    assert len(calls) == 1 + 4 and first == best == cpu["wall_s"] == 0.25
 
 
 def test_bench_renders_a_result_file_and_rejects_what_is_not_one(tmp_path, capsys):

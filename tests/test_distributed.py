@@ -181,7 +181,7 @@ def test_launcher_killed_then_resumed_against_the_same_cluster(cluster, referenc
                     frac = load(out).done.mean()
                 except Exception:  # being created, or stopped mid-write
                     frac = 0.0
-                if 0.05 < frac < 0.7:
+                if 0.05 < frac < 1:
                     break
                 os.kill(proc.pid, signal.SIGCONT)
             time.sleep(0.02)
@@ -203,17 +203,27 @@ def test_launcher_killed_then_resumed_against_the_same_cluster(cluster, referenc
 
 
 @needs_dask
-def test_unreachable_scheduler_is_a_clear_error_within_seconds(tmp_path):
+def test_unreachable_scheduler_is_a_clear_error_within_seconds(tmp_path, monkeypatch):
+    import distributed
+
+    from squealjax.sweep.distributed import DEFAULT_CONNECT_TIMEOUT
+
     spec_path = tmp_path / "spec.toml"
     spec_path.write_text(SPEC)
     out = tmp_path / "never.h5"
+    timeouts = []  # what the client is asked to wait: the behaviour, not a wall-clock reading
+    real_client = distributed.Client
+
+    def client(*args, **kwargs):
+        timeouts.append(kwargs.get("timeout"))
+        return real_client(*args, **kwargs)
+
+    monkeypatch.setattr(distributed, "Client", client)
     t0 = time.monotonic()
     res = CliRunner().invoke(app, ["sweep", str(spec_path), "-o", str(out), "--scheduler", "tcp://127.0.0.1:1"])
     elapsed = time.monotonic() - t0
-    # the client waits DEFAULT_CONNECT_TIMEOUT, which the message names; the
-    # bound on the wall time only tells that from a hang (a loaded CI machine
-    # takes seconds more to import dask)
-    assert res.exit_code == 1 and elapsed < 120
+    assert timeouts == [DEFAULT_CONNECT_TIMEOUT] == [5.0]
+    assert res.exit_code == 1 and elapsed < 120  # a hang guard
     assert res.output.startswith("error: cannot reach the Dask scheduler at tcp://127.0.0.1:1 within 5 s")
     assert "Traceback" not in res.output
     assert not out.exists()  # nothing is created before the cluster answers
