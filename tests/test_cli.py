@@ -338,6 +338,25 @@ def test_bench_renders_a_result_file_and_rejects_what_is_not_one(tmp_path, capsy
     assert exc.value.code == 2 and "not a benchmark result file" in capsys.readouterr().err
 
 
+def test_bench_times_the_symbolic_derivation_and_its_cache(tmp_path, capsys):
+    # the derivation's budget (a minute, a second cached) is the benchmark's to
+    # measure, not a test's: here only that it runs, and how it is reported
+    pytest.importorskip("sympy")
+    from squealjax import benchmark
+
+    out = benchmark.symbolic_derivation()
+    assert out["from_cache"] == [False, True] and out["derive_s"] > 0 and out["cached_s"] >= 0
+    latest = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "latest.json"
+    result = {**json.loads(latest.read_text()), "symbolic": {**out, "derive_s": 1.25, "cached_s": 0.0042}}
+    path = tmp_path / "with_symbolic.json"
+    path.write_text(json.dumps(result))
+    assert benchmark.main(["--render", str(path)]) == 0
+    line = "Symbolic derivation of the wobbling disk model from its Lagrangian: 1.25 s, 4.2 ms from the cache"
+    assert line in capsys.readouterr().out
+    assert "skipped (no sympy)" in benchmark.symbolic_text({"skipped": "no sympy"})
+    assert benchmark.symbolic_text(None) == ""
+
+
 def test_bench_rejects_sizes_below_its_minimum():
     res = invoke("bench", "--points", "10")
     assert res.exit_code == 2

@@ -739,6 +739,27 @@ def run_cache_experiment() -> dict:
     return out
 
 
+def symbolic_derivation() -> dict:
+    """Seconds to derive the shipped wobbling-disk model's ``M, D, K`` from
+    its Lagrangian (:mod:`squealjax.symbolic`, a fresh cache folder) and to
+    read them back from that cache, in this process; the symbolic models'
+    budget is under a minute and under a second. ``{"skipped": why}`` where
+    sympy is not installed (it is the optional ``symbolic`` extra)."""
+    try:
+        import squealjax.symbolic as sym
+    except ImportError as exc:
+        return {"skipped": str(exc)}
+    description = sym.wobbling_disk_description()
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        first = sym.derive(description, directory=tmp)
+        t1 = time.perf_counter()
+        again = sym.derive(description, directory=tmp)
+        t2 = time.perf_counter()
+    return {"model": "wobbling disk", "derive_s": t1 - t0, "cached_s": t2 - t1,
+            "from_cache": [first.from_cache, again.from_cache]}
+
+
 # ---------------------------------------------------------------------------
 # the sweep row (end-to-end, HDF5)
 # ---------------------------------------------------------------------------
@@ -862,7 +883,19 @@ def print_table(result: dict) -> None:
         for label, r in result["cache_experiment"].items():
             print(f"  {label:12s} " + ", ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}"
                                               for k, v in r.items()))
+    print(symbolic_text(result.get("symbolic")), end="")
     print("\ntargets: " + "; ".join(f"{k}: {v}" for k, v in TARGETS.items()))
+
+
+def symbolic_text(symbolic: dict | None) -> str:
+    """The symbolic derivation's line (console and Markdown), or nothing."""
+    if not symbolic:
+        return ""
+    if "skipped" in symbolic:
+        return f"\nSymbolic derivation: skipped ({symbolic['skipped']}).\n"
+    return (f"\nSymbolic derivation of the {symbolic['model']} model from its Lagrangian: "
+            f"{symbolic['derive_s']:.2f} s, {symbolic['cached_s'] * 1e3:.1f} ms from the cache "
+            "(budget: under 60 s, under 1 s).\n")
 
 
 def _md_row(cells) -> str:
@@ -935,7 +968,7 @@ def markdown(result: dict) -> str:
                   _md_row(["", "is_stable", "critical"]), _md_row(["---"] * 3)]
         for label, r in result["cache_experiment"].items():
             lines.append(_md_row([label, fmt(r.get("is_stable_first_s"), ".2f"), fmt(r.get("critical_first_s"), ".2f")]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + symbolic_text(result.get("symbolic"))
 
 
 def main(argv=None, default_out: str = "bench.json", default_markdown: str | None = None) -> int:
@@ -1026,6 +1059,7 @@ def _main(ap: argparse.ArgumentParser, args: argparse.Namespace) -> int:
                                                   for kind, rate in ok["one-core"]["kernels_alone"].items()}}
         print("  compilation-cache experiment ...", flush=True)
         result["cache_experiment"] = run_cache_experiment()
+        result["symbolic"] = symbolic_derivation()
     print_table(result)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
