@@ -163,6 +163,45 @@ def test_a_sweep_encodes_every_chunk_itself_and_gzip_stores_what_none_stores(tmp
             np.testing.assert_array_equal(g[name][...], n[name][...])
 
 
+def test_chunks_encoded_ahead_on_another_thread_are_stored_as_the_writer_stores_them(tmp_path):
+    # a sweep's last group: every other chunk encoded on a second thread while
+    # the writer writes the one before; the file must not differ by a byte
+    from concurrent.futures import ThreadPoolExecutor
+
+    from squealjax.io.hdf5 import ResultWriter
+    from squealjax.sweep import grid
+    from squealjax.sweep.run import compute_chunk, layout_for, options_for
+
+    spec = parse_spec(SPEC)
+    opts = options_for(spec)
+    chunks = grid.chunk_layout(spec.shape, spec.chunk_size)
+    parts = [(c.index, compute_chunk(spec, opts, grid.chunk_points(spec, c), c.shape)) for c in chunks]
+    assert len(parts) >= 3
+    with ResultWriter.create(tmp_path / "plain.h5", layout_for(spec)) as plain:
+        for index, arrays in parts:
+            plain.write(index, arrays)
+        plain.finish()
+    with ResultWriter.create(tmp_path / "ahead.h5", layout_for(spec)) as ahead:
+        assert ahead.encode(*parts[1]) == {}  # no dataset met yet: all left to write
+        ahead.write(*parts[0])
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            encoded = [pool.submit(ahead.encode, *part) for part in parts[1:]]
+            for part, future in zip(parts[1:], encoded):
+                enc = future.result()
+                assert set(enc) == set(part[1])  # every dataset of the chunk
+                ahead.write(*part, enc)
+        ahead.finish()
+    with h5py.File(tmp_path / "plain.h5", "r") as p, h5py.File(tmp_path / "ahead.h5", "r") as a:
+        names = [k for k in p if isinstance(p[k], h5py.Dataset) and p[k].chunks and p[k].ndim >= 2]
+        assert {"critical", "status", "eigenvalues_re"} <= set(names)
+        for name in names:
+            ds, da = p[name], a[name]
+            for i in range(ds.id.get_num_chunks()):
+                info = ds.id.get_chunk_info(i)
+                assert da.id.read_direct_chunk(info.chunk_offset) == ds.id.read_direct_chunk(info.chunk_offset)
+            np.testing.assert_array_equal(da[...], ds[...])
+
+
 def test_random_planes_are_stored_and_runs_are_deflated():
     rng = np.random.default_rng(3)
     n = 1 << 16

@@ -279,13 +279,14 @@ class ResultWriter:
     def slices(self, index: int) -> tuple[slice, ...]:
         return self._slices[index]
 
-    def write(self, index: int, arrays: Mapping[str, np.ndarray]) -> None:
+    def write(self, index: int, arrays: Mapping[str, np.ndarray], encoded: Mapping[str, list] | None = None) -> None:
         """Write chunk ``index``: ``{dataset path: array of the hyperslab's shape}``;
-        then flush, mark it done, flush again."""
+        then flush, mark it done, flush again. ``encoded``: what
+        :meth:`encode` made of these arrays, stored as it is."""
         sl = self._slices[index]
         try:
             for name, values in arrays.items():
-                self._write_region(name, sl, values)
+                self._write_region(name, sl, values, None if encoded is None else encoded.get(name))
             self._file.flush()
             self._done[index] = 1
             self._file.flush()
@@ -293,7 +294,29 @@ class ResultWriter:
             raise ResultFileError(f"cannot write chunk {index} to {self.path}: {exc} (disk full?)") from exc
         self.chunk_done[index] = True
 
-    def _write_region(self, name: str, sl: tuple[slice, ...], values: np.ndarray) -> None:
+    def encode(self, index: int, arrays: Mapping[str, np.ndarray]) -> dict[str, list]:
+        """The storage chunks of chunk ``index``'s arrays, encoded as
+        :meth:`write` would (``{dataset path: [(chunk offset, bytes)]}``), for
+        the datasets whose storage this writer has met already (the others
+        are left to :meth:`write`). Numpy and zlib only, no HDF5 call: another
+        thread may encode one chunk while this writer writes another."""
+        sl = self._slices[index]
+        out = {}
+        for name, values in arrays.items():
+            known = self._datasets.get(name)
+            if known is not None and known[1] is not None:
+                chunks = self._encoded(known[1], sl, values)
+                if chunks is not None:
+                    out[name] = chunks
+        return out
+
+    @staticmethod
+    def _encoded(storage: deflate.Storage, sl: tuple[slice, ...], values: np.ndarray) -> list | None:
+        values = np.asarray(values)
+        start = tuple(s.start for s in sl) + (0,) * (values.ndim - len(sl))
+        return deflate.encoded_chunks(storage, start, values)
+
+    def _write_region(self, name: str, sl: tuple[slice, ...], values: np.ndarray, encoded: list | None = None) -> None:
         # gzip datasets: whole storage chunks deflated by io.deflate (half the
         # CPU of HDF5's filter, and the GIL released meanwhile), and those of
         # unfiltered ones written as they are (h5py's selections cost more
@@ -303,9 +326,8 @@ class ResultWriter:
             self._datasets[name] = (ds, deflate.Storage.direct(ds))
         ds, storage = self._datasets[name]
         if storage is not None:
-            values = np.asarray(values)
-            start = tuple(s.start for s in sl) + (0,) * (values.ndim - len(sl))
-            encoded = deflate.encoded_chunks(storage, start, values)
+            if encoded is None:
+                encoded = self._encoded(storage, sl, values)
             if encoded is not None:
                 for offset, data in encoded:
                     ds.id.write_direct_chunk(offset, data)

@@ -14,7 +14,13 @@ paths) run side by side, so one chunk keeps every core busy.
 Compute and I/O overlap: while the main thread computes a group of
 consecutive chunks (:data:`GROUP_POINTS`; JAX releases the GIL), one writer
 thread writes the group before, chunk by chunk, and at most one group waits
-in memory, so peak memory is a few chunks whatever the sweep's size.
+in memory, so peak memory is a few chunks whatever the sweep's size. The
+last group's writes come after the last kernel, with a core idle: there a
+second thread encodes every other chunk (gzip: deflated by
+:mod:`squealjax.io.deflate`, zlib releasing the GIL) while the writer
+writes the one before (the 10^6-point benchmark map's last 7.9-8.6 ms
+became 5.2-7.0 ms). Earlier groups' writes run beside the kernels on the
+same cores, where a second encoder would only take from them.
 """
 
 from __future__ import annotations
@@ -358,15 +364,19 @@ def run_sweep(
             if progress:
                 progress(Progress(done_points, total_points, done_chunks, len(chunks)))
 
-    def write_group(parts) -> None:
-        for index, arrays in parts:
-            writer.write(index, arrays)
+    def write_group(parts, encoder: ThreadPoolExecutor | None = None) -> None:
+        # with an encoder (the last group, written after the last kernel while
+        # a core idles) every other chunk is encoded on its thread meanwhile
+        ahead = {k: encoder.submit(writer.encode, *parts[k]) for k in range(1, len(parts), 2)} if encoder else {}
+        for k, (index, arrays) in enumerate(parts):
+            writer.write(index, arrays, ahead[k].result() if k in ahead else None)
 
     todo = [chunk for chunk in chunks if not writer.chunk_done[chunk.index]]
     capacity = padded_size(spec)
     per_group = max(1, min(MAX_GROUP, GROUP_POINTS // capacity))
     try:
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="squealjax-writer") as pool:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="squealjax-writer") as pool, \
+                ThreadPoolExecutor(max_workers=1, thread_name_prefix="squealjax-encoder") as encoder:
             try:
                 for g in range(0, len(todo), per_group):
                     group = todo[g : g + per_group]
@@ -381,7 +391,8 @@ def run_sweep(
                                                     for k, v in flat.items()}))
                         start = stop
                     settle()  # at most one group's writes in flight: memory stays flat
-                    pending = (pool.submit(write_group, parts), group)
+                    last = g + per_group >= len(todo)
+                    pending = (pool.submit(write_group, parts, encoder if last else None), group)
                 settle()
             except KeyboardInterrupt:
                 settle()
