@@ -1048,7 +1048,7 @@ def _main(ap: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             result["cores_ratio"] = {
                 f"{kernel} ({cfg})": ok[cfg][kernel]["points_per_s"] / ok["one-core"][kernel]["points_per_s"]
                 for cfg in ("one-device", "device-per-core", "process-per-core") if cfg in ok
-                for kernel in ("is_stable", "eigenvalues", "critical")
+                for kernel in WORKER_CALLS
             }
             # what these kernels could reach here: cores x one pinned core, kernel alone, no overhead
             from squealjax.devices import usable_cores
