@@ -373,3 +373,50 @@ def test_bench_rejects_a_negative_minimum_time(capsys):
         benchmark.main(["--min-time", "-0.5"])
     assert exc.value.code == 2
     assert "--min-time must be >= 0 seconds, got -0.5" in capsys.readouterr().err
+
+
+def _help_texts():
+    """``(where, text)`` of every help text the CLI shows: each command's
+    docstring (or ``help=``) and each of its parameters' ``help``."""
+    import typer.main
+
+    group = typer.main.get_command(app)
+    yield "squealjax", group.help or ""
+    for name, cmd in group.commands.items():
+        yield name, cmd.help or ""
+        for param in cmd.params:
+            yield f"{name} {param.name}", getattr(param, "help", None) or ""
+
+
+def test_help_shows_every_text_as_written():
+    # typer renders help through Rich markup, where "[lo, hi]" or
+    # "squealjax[distributed]" is a style tag and vanishes from the screen:
+    # the only markup our texts may hold is an escaped bracket, "\\[".
+    from rich.text import Text
+
+    lost = [(where, text) for where, text in _help_texts()
+            if Text.from_markup(text).plain != text.replace("\\[", "[")]
+    assert not lost, f"Rich markup eats part of these help texts (escape '[' as '\\\\['): {lost}"
+
+
+def test_command_summaries_are_one_line():
+    # the command list shows a docstring's first paragraph with its line
+    # breaks kept, so a summary wrapped in the source is wrapped mid-sentence there
+    import inspect
+
+    wrapped = [where for where, text in _help_texts()
+               if " " not in where and "\n" in inspect.cleandoc(text).split("\n\n")[0]]
+    assert not wrapped, f"first paragraph of the help spans several lines: {wrapped}"
+
+
+def test_bench_command_defaults_are_the_benchmark_scripts():
+    # `squealjax bench` and benchmarks/bench.py are documented as the same run
+    import inspect
+
+    from squealjax import benchmark
+    from squealjax.cli import bench_command
+
+    cli = {name: p.default for name, p in inspect.signature(bench_command).parameters.items()}
+    script = vars(benchmark.argument_parser().parse_args([]))
+    for name in ("points", "critical_points", "sweep_points", "reps", "min_time"):
+        assert cli[name] == script[name], (name, cli[name], script[name])

@@ -971,8 +971,8 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n" + symbolic_text(result.get("symbolic"))
 
 
-def main(argv=None, default_out: str = "bench.json", default_markdown: str | None = None) -> int:
-    global MIN_STEADY_S  # --min-time, for timed() in this process
+def argument_parser(default_out: str = "bench.json", default_markdown: str | None = None) -> argparse.ArgumentParser:
+    """The options of :func:`main` (``squealjax bench`` passes its own through them)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=1 << 20, help="points of the stability/eigenvalue rows")
     ap.add_argument("--critical-points", type=int, default=1 << 20,
@@ -995,6 +995,12 @@ def main(argv=None, default_out: str = "bench.json", default_markdown: str | Non
     ap.add_argument("--rank", type=int, default=0, help=argparse.SUPPRESS)  # its rank
     ap.add_argument("--ranks", type=int, default=1, help=argparse.SUPPRESS)  # and the workers in all
     ap.add_argument("--cache-worker", action="store_true", help=argparse.SUPPRESS)
+    return ap
+
+
+def main(argv=None, default_out: str = "bench.json", default_markdown: str | None = None) -> int:
+    global MIN_STEADY_S  # --min-time, for timed() in this process
+    ap = argument_parser(default_out, default_markdown)
     args = ap.parse_args(argv)
     if not args.min_time >= 0:
         ap.error(f"--min-time must be >= 0 seconds, got {args.min_time}")

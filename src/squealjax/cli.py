@@ -152,12 +152,13 @@ def critical_command(
     lo: Annotated[float, typer.Option("--lo", help="Lower end of the search range (unit of --over).")],
     hi: Annotated[float, typer.Option("--hi", help="Upper end of the search range (unit of --over).")],
     set_: SetOption = None,
-    scan_points: Annotated[int, typer.Option(help="Scan values in [lo, hi] before bisection.")] = 128,
+    scan_points: Annotated[int, typer.Option(help="Scan values in \\[lo, hi] before bisection.")] = 128,
     rtol: Annotated[float, typer.Option(help="Relative tolerance of the bisection.")] = 1e-12,
     as_json: JsonOption = False,
 ) -> None:
-    """Smallest value of --over in [--lo, --hi] at which the model is unstable,
-    with its onset record.
+    """Smallest value of --over in [--lo, --hi] where the model is unstable.
+
+    Prints it with its onset record.
 
     Status: 'crossing' (found), 'unstable_at_lo' (critical = lo) or 'stable'
     (no instability on the range; critical is null in --json). Also reported:
@@ -304,12 +305,13 @@ def optimize_command(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing --output file.")] = False,
     as_json: JsonOption = False,
 ) -> None:
-    """Maximise or minimise the critical value (or the margin to an operating
-    value) over design parameters within bounds, with equality constraints.
+    """Maximise or minimise the critical value, or the margin to an operating value.
+
+    The design parameters vary within bounds, under equality constraints.
 
     Uses exact gradients (implicit function theorem + autodiff) with SciPy's
     SLSQP from several starts; prints the optimum, the active bounds and the
-    improvement over the start. Needs: pip install 'squealjax[optimize]'.
+    improvement over the start. Needs: pip install 'squealjax\\[optimize]'.
     See docs/optimize.md.
     """
     from squealjax.optimize import load_problem, main_text, solve, write_path
@@ -349,13 +351,13 @@ SchedulerOption = Annotated[
     Optional[str],
     typer.Option("--scheduler", metavar="tcp://HOST:8786",
                  help="Compute the chunks on the Dask cluster with this scheduler; this process writes the file. "
-                      "Needs pip install 'squealjax[distributed]'; see docs/distributed.md."),
+                      "Needs pip install 'squealjax\\[distributed]'; see docs/distributed.md."),
 ]
 WorkersOption = Annotated[
     Optional[int],
     typer.Option("--workers", metavar="N",
                  help="Compute the chunks on a local Dask cluster of N worker processes (1 thread each). "
-                      "Needs pip install 'squealjax[distributed]'."),
+                      "Needs pip install 'squealjax\\[distributed]'."),
 ]
 
 
@@ -567,8 +569,9 @@ def reproduce_command(
     force: Annotated[bool, typer.Option("--force/--no-force", help="Recompute files that already exist.")] = True,
     quiet: QuietOption = False,
 ) -> None:
-    """The main job: run the paper's sweeps (Figs. 9-12 and two 2-D maps),
-    write their HDF5 files and figures into --out, and print the headline numbers."""
+    """The main job: the paper's sweeps (Figs. 9-12 and two 2-D maps) and their figures.
+
+    Writes their HDF5 files and PNG figures into --out and prints the headline numbers."""
     from squealjax.reproduce import reproduce
 
     reproduce(out, sweeps_dir=sweeps, skip_maps=skip_maps, force=force,
@@ -579,7 +582,8 @@ def reproduce_command(
 @command("bench")
 def bench_command(
     points: Annotated[int, typer.Option(min=1024, help="Points of the stability and eigenvalue rows.")] = 1 << 20,
-    critical_points: Annotated[int, typer.Option(min=64, help="Points of the critical-speed row.")] = 1 << 16,
+    critical_points: Annotated[int, typer.Option(min=64, help="Points of the critical-speed row (one call; a second row times "
+                                                                 "2^16 of them).")] = 1 << 20,
     sweep_points: Annotated[int, typer.Option(min=0, help="Points of the end-to-end sweep row (0: skip it).")] = 1 << 20,
     reps: Annotated[int, typer.Option(min=1, help="Steady-state repetitions per row at least (the best counts).")] = 3,
     min_time: Annotated[float, typer.Option(min=0.0, help="Repeat each row's call until its steady calls took this "
@@ -598,8 +602,8 @@ def bench_command(
     a numpy bisection baseline, and a critical-speed sweep to HDF5 end to end.
     Prints points/s, ratios to the baselines, compile time, peak RSS and accuracy
     against LAPACK, and writes the same with the machine's CPU and core count as
-    JSON. A full run takes 1-2 minutes on 2 cores; the defaults are the issue's
-    sizes. benchmarks/bench.py in a checkout runs the same into
+    JSON. A full run takes about 2-3 minutes on 2 cores; the defaults are the
+    issue's sizes. benchmarks/bench.py in a checkout runs the same into
     benchmarks/results/latest.json.
     """
     from squealjax import benchmark
