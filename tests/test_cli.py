@@ -420,3 +420,12 @@ def test_bench_command_defaults_are_the_benchmark_scripts():
     script = vars(benchmark.argument_parser().parse_args([]))
     for name in ("points", "critical_points", "sweep_points", "reps", "min_time"):
         assert cli[name] == script[name], (name, cli[name], script[name])
+
+
+def test_progress_bar_shows_the_file_name_as_written():
+    # the label is the output's file name, which may hold brackets
+    from squealjax.cli import _ProgressBar
+
+    bar = _ProgressBar(10, "map[v2].h5", quiet=True)._bar
+    task = bar.tasks[0]
+    assert bar.columns[0].render(task).plain == "map[v2].h5"

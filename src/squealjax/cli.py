@@ -370,7 +370,7 @@ class _ProgressBar:
 
         console = Console(stderr=True)
         self._bar = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.description}", markup=False), BarColumn(),  # a file name, not Rich markup MofNCompleteColumn(),
             TextColumn("points  {task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
             console=console, disable=quiet or not console.is_terminal, transient=False,
         )
