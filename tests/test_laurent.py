@@ -635,3 +635,17 @@ def test_constant_sign_prepass_on_other_parameters_matches_the_lapack_search(nam
     crossing = fast.status == sj.Status.CROSSING
     np.testing.assert_allclose(fast.value[crossing], ref.value[crossing], rtol=1e-9)
     np.testing.assert_array_equal(np.isnan(fast.value), np.isnan(ref.value))
+
+
+def test_laurent_entries_of_incomplete_parameters_is_an_error_not_none():
+    # None means "not Laurent": a missing value must not read as that
+    from squealjax.errors import ParameterError
+
+    mdl = model("vonwagner")
+    values, _ = mdl.resolve({}, exclude=("Omega",))
+    assert mdl.laurent_entries(values, "Omega") is not None
+    values.pop("d")
+    with pytest.raises(ParameterError, match=r"no value for parameters \['d'\]"):
+        mdl.laurent_entries(values, "Omega")
+    with pytest.raises(ParameterError, match="no value for parameters"):
+        mdl.laurent_entries({}, "Omega")

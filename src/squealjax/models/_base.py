@@ -326,10 +326,16 @@ class Model:
         then not Laurent in ``over`` as far as kernels can tell.
         """
         self.parameter(over)
+        given = {**params, over: Laurent.variable()}
+        # a missing value is the caller's error, not a model that is not Laurent
+        missing = set(self.parameter_names) - set(given) - set(self.dependent_defaults)
+        if missing:
+            raise ParameterError(f"model {self.name!r}: no value for parameters {sorted(missing)} "
+                                 f"(laurent_entries needs every parameter but {over!r})")
         token = _UNSTACKED.set(_LAURENT)
         try:
             # the dependent defaults too may use the variable (Phi = 2*Theta)
-            built = self.matrices(self.complete({**params, over: Laurent.variable()}))
+            built = self.matrices(self.complete(given))
         except Exception:  # noqa: BLE001 - anything beyond Laurent arithmetic: not Laurent
             return None
         finally:
