@@ -16,6 +16,9 @@ from squealjax.sweep.run import run_sweep
 from squealjax.sweep.spec import parse_spec
 
 DTYPES = ["f8", "i1", "i4", "c16"]
+#: Every encoder installed here (isal is a dependency where it has wheels, so
+#: CI tests both; zlib is always there and is what other platforms use).
+ENCODERS = list(deflate.AVAILABLE_ENCODERS)
 
 
 def _values(dtype, shape, seed=0):
@@ -33,9 +36,11 @@ def _dataset(f, name, dtype, shape, chunks, **filters):
     return f.create_dataset(name, shape=shape, dtype=dtype, chunks=chunks, fillvalue=fill, **kw)
 
 
+@pytest.mark.parametrize("encoder", ENCODERS)
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_direct_chunks_read_back_through_hdf5(tmp_path, dtype):
+def test_direct_chunks_read_back_through_hdf5(tmp_path, dtype, encoder, monkeypatch):
     # 37 x 23 (x 3 trailing) in 8 x 5 (x 3) chunks: edge chunks on both axes
+    monkeypatch.setattr(deflate, "ENCODER", encoder)
     shape, chunks = (37, 23, 3), (8, 5, 3)
     with h5py.File(tmp_path / "a.h5", "w") as f:
         ds = _dataset(f, "x", dtype, shape, chunks)
@@ -163,6 +168,26 @@ def test_a_sweep_encodes_every_chunk_itself_and_gzip_stores_what_none_stores(tmp
             np.testing.assert_array_equal(g[name][...], n[name][...])
 
 
+def test_a_sweep_stores_the_same_values_with_either_encoder(tmp_path, monkeypatch):
+    files = {}
+    for encoder in ENCODERS:
+        monkeypatch.setattr(deflate, "ENCODER", encoder)
+        files[encoder] = tmp_path / f"{encoder}.h5"
+        run_sweep(parse_spec(SPEC), files[encoder])
+    run_sweep(parse_spec('compression = "none"\n' + SPEC), tmp_path / "none.h5")
+    with h5py.File(tmp_path / "none.h5", "r") as n:
+        names = [k for k in n if isinstance(n[k], h5py.Dataset) and n[k].ndim >= 2]
+        assert {"critical", "status", "eigenvalues_re"} <= set(names)
+        for encoder, path in files.items():
+            with h5py.File(path, "r") as g:
+                for name in names:
+                    np.testing.assert_array_equal(g[name][...], n[name][...], err_msg=f"{encoder}: {name}")
+    if len(files) == 2:  # and each encoder did write its own chunks
+        with h5py.File(files["isal"], "r") as a, h5py.File(files["zlib"], "r") as b:
+            offset = a["critical"].id.get_chunk_info(0).chunk_offset
+            assert a["critical"].id.read_direct_chunk(offset)[1] != b["critical"].id.read_direct_chunk(offset)[1]
+
+
 def test_chunks_encoded_ahead_on_another_thread_are_stored_as_the_writer_stores_them(tmp_path):
     # a sweep's last group: every other chunk encoded on a second thread while
     # the writer writes the one before; the file must not differ by a byte
@@ -219,7 +244,7 @@ def test_deflated_chunks_inflate_to_the_shuffled_block_and_are_no_larger_than_on
     block = _values(dtype, (64, 256), seed=4)
     rng = np.random.default_rng(5)
     block[rng.random(64) < 0.3] = block.flat[0]  # some rows of one value: runs in every plane
-    data = deflate.deflated(block)
+    data = deflate.deflated(block, "zlib")
     assert zlib.decompress(data) == deflate.shuffled(block)  # zlib's own inflate, header and checksum
     one = zlib.compressobj(deflate.ZLIB_LEVEL, zlib.DEFLATED, zlib.MAX_WBITS, 8, deflate.ZLIB_STRATEGY)
     single = one.compress(deflate.shuffled(block)) + one.flush()
@@ -233,10 +258,30 @@ def test_planes_longer_than_a_stored_block_are_split_across_blocks():
     block = np.random.default_rng(8).normal(size=n)
     planes = np.frombuffer(deflate.shuffled(block), dtype=np.uint8).reshape(8, -1)
     assert sum(map(deflate.incompressible, planes)) >= 4
-    data = deflate.deflated(block)
+    data = deflate.deflated(block, "zlib")
     assert zlib.decompress(data) == deflate.shuffled(block)
     # each stored plane: its bytes plus 5 header bytes per block, three blocks
     assert len(data) >= sum(n + 15 for p in planes if deflate.incompressible(p))
+
+
+@pytest.mark.skipif("isal" not in ENCODERS, reason="the isal package is not installed")
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_isal_chunks_inflate_to_the_shuffled_block_and_decode_like_zlibs(dtype):
+    # the same bytes as the zlib path decode to, by zlib's inflate (header and
+    # checksum checked): any deflate stream inflates alike
+    block = _values(dtype, (64, 256), seed=9)
+    data = deflate.deflated(block, "isal")
+    assert zlib.decompress(data) == deflate.shuffled(block) == zlib.decompress(deflate.deflated(block, "zlib"))
+    assert len(data) <= len(deflate.shuffled(block)) + 1024  # stored blocks at worst
+
+
+def test_unknown_or_missing_encoders_are_refused():
+    block = np.zeros(16)
+    with pytest.raises(ValueError, match="unknown deflate encoder 'lz4'"):
+        deflate.deflated(block, "lz4")
+    if "isal" not in ENCODERS:
+        with pytest.raises(ValueError, match="pip install isal"):
+            deflate.deflated(block, "isal")
 
 
 def test_stored_planes_read_back_through_hdf5(tmp_path):

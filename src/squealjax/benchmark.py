@@ -811,6 +811,9 @@ hi = 1e4
     _, _, kernel = timed(lambda: opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, mu=mu.reshape(-1),
                                                        N0=n0.reshape(-1)), max(1, reps))
     pps = side * side / elapsed
+    from squealjax.io import deflate
+
+    encoder = deflate.ENCODER if compression == "gzip" else None
     return {
         "row": "sweep end-to-end (critical map -> HDF5)" + ("" if compression == "gzip" else f", compression {compression}"),
         "kind": "sweep", "points": side * side,
@@ -818,7 +821,9 @@ hi = 1e4
         "peak_rss_mb": peak_rss_mb(), "file_mb": size / 2**20, "kernel_s": kernel,
         "sweep_over_kernel": elapsed / kernel,
         "accuracy": {"sweep_over_kernel": elapsed / kernel, "kernel_s": kernel},
-        "note": f"mu x N0 grid, compression {compression}, kernel chunk {opts.chunk_size}; steady state as every row "
+        "encoder": encoder,
+        "note": f"mu x N0 grid, compression {compression}{f' (deflate by {encoder})' if encoder else ''}, "
+        f"kernel chunk {opts.chunk_size}; steady state as every row "
         "(its compile excluded, reported); "
         "kernel_s: Options.critical_result on the same points in memory",
     }

@@ -29,6 +29,20 @@ of deflate as one run-length stream a chunk, 16-18 ms so; 5.00 MB either way
 (and 37-58 against 13-19 ms for the whole of :func:`encoded_chunks`, with
 the cheaper plane test of :func:`incompressible`).
 
+Where the ``isal`` package is installed (a dependency of squealjax on the
+platforms it has wheels for), a chunk is instead shuffled and deflated in one
+call of Intel's ISA-L (``isal_zlib.compress`` at level 1, GIL released), whose
+deflate finds the runs without zlib's search and is fast on random bytes too.
+On the same map's three datasets (16 storage chunks each, quiet machine,
+best of 20): ``critical`` (float64, 8 MB) 13.3-14.1 ms of CPU against
+13.9-14.5 ms for the zlib path above, ``changes`` (int32, 4 MB, long runs)
+1.7 against 12.5-13.1 ms, ``status`` (int8, 1 MB) 0.17 against 2.9 ms; 4.56
+MB in all against 5.01 MB (:data:`ENCODER` says which is used). A sweep of
+that map (2 cores) then costs what an uncompressed one does (best of 8,
+alternating fresh processes: 94.4-94.8 ms against 92.6-94.3 ms uncompressed
+and 97-118 ms with the zlib path). Both are standard zlib
+streams; a file does not tell which encoder wrote it.
+
 Only whole storage chunks are written this way (a hyperslab that starts on a
 chunk boundary on every axis and ends on one or at the dataset's edge); a
 chunk that extends past the edge is padded with the fill value, as HDF5 itself
@@ -46,8 +60,24 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-__all__ = ["ZLIB_LEVEL", "ZLIB_STRATEGY", "Storage", "deflated", "direct_deflate", "direct_raw", "encoded_chunks",
-           "incompressible", "shuffled"]
+try:  # Intel ISA-L's deflate (see the module's docstring); zlib where it is not installed
+    from isal import isal_zlib as _isal_zlib
+except ImportError:  # pragma: no cover - the platforms without isal wheels
+    _isal_zlib = None
+
+__all__ = ["AVAILABLE_ENCODERS", "ENCODER", "ENCODERS", "ISAL_LEVEL", "ZLIB_LEVEL", "ZLIB_STRATEGY", "Storage", "deflated",
+           "deflated_zlib", "direct_deflate", "direct_raw", "encoded_chunks", "incompressible", "shuffled"]
+
+#: The deflate encoders :func:`deflated` knows, and the ones installed here.
+ENCODERS = ("isal", "zlib")
+AVAILABLE_ENCODERS = ("isal", "zlib") if _isal_zlib is not None else ("zlib",)
+#: The encoder :func:`deflated` uses by default: ISA-L where the ``isal``
+#: package is installed (half the CPU time of the zlib path on a critical map's
+#: three datasets, ~9% smaller), else zlib.
+ENCODER = AVAILABLE_ENCODERS[0]
+#: ISA-L's level (0-3): 1 and 2 measured alike on a critical map (8.8 / 9.2 ms
+#: for 8 MB, 4.55 / 4.51 MB), 3 slower (15 ms), 0 larger (5.5 MB).
+ISAL_LEVEL = 1
 
 #: zlib's level and strategy for the chunks encoded here (the level hardly
 #: matters with ``Z_RLE``; 1 as the sweep file's ``gzip`` filter is declared).
@@ -125,9 +155,23 @@ def incompressible(plane: np.ndarray) -> bool:
     return float(-(p * np.log2(p)).sum()) >= STORED_ENTROPY
 
 
-def deflated(block: np.ndarray) -> bytes:
+def deflated(block: np.ndarray, encoder: str | None = None) -> bytes:
     """``block`` shuffled (:func:`shuffled`) and deflated in the zlib format,
-    what HDF5's shuffle then deflate filters store: each byte plane stored
+    what HDF5's shuffle then deflate filters store, by ``encoder`` (one of
+    :data:`AVAILABLE_ENCODERS`; default :data:`ENCODER`)."""
+    encoder = ENCODER if encoder is None else encoder
+    if encoder == "isal":
+        if _isal_zlib is None:
+            raise ValueError("deflate encoder 'isal' needs the isal package (pip install isal); "
+                             f"available here: {', '.join(AVAILABLE_ENCODERS)}")
+        return _isal_zlib.compress(shuffled(block), ISAL_LEVEL)
+    if encoder != "zlib":
+        raise ValueError(f"unknown deflate encoder {encoder!r}; valid: {', '.join(ENCODERS)}")
+    return deflated_zlib(block)
+
+
+def deflated_zlib(block: np.ndarray) -> bytes:
+    """:func:`deflated` by zlib: each byte plane stored
     where it is :func:`incompressible`, else run-length deflated by a
     compressor of its own and ended by a sync flush (byte aligned, not
     final), so that the planes' blocks follow one another in one stream."""

@@ -63,10 +63,11 @@ class Dataset:
 #: file), as h5py's ``create_dataset`` arguments. gzip (deflate after the
 #: byte shuffle) is read by every HDF5 tool (MATLAB, h5dump, netCDF-C);
 #: h5py's own lzf by h5py and what builds on it (xarray's h5netcdf engine,
-#: pandas) only. The writer deflates gzip datasets' chunks itself, with zlib's
-#: run-length strategy, its nearly random byte planes stored
-#: (:mod:`squealjax.io.deflate`): on a 10^6-point critical map (float64
-#: ``critical``: 8 MB raw) 13-19 ms of CPU for 5.0 MB (37-58 ms in one
+#: pandas) only. The writer deflates gzip datasets' chunks itself
+#: (:mod:`squealjax.io.deflate`: by ISA-L where the isal package is installed,
+#: 16 ms of CPU for a 10^6-point critical map's three datasets, 4.56 MB; else)
+#: with zlib's run-length strategy, its nearly random byte planes stored: on a
+#: 10^6-point critical map (float64 ``critical``: 8 MB raw) 13-19 ms of CPU for 5.0 MB (37-58 ms in one
 #: run-length stream a chunk), against ~100 ms for 4.4 MB by HDF5's filter at
 #: level 1 (lzf: 4.45 MB, ~46 ms; none: 8 MB, its chunks written whole by the
 #: writer too). On a machine whose cores all compute, that time comes out of
@@ -298,7 +299,7 @@ class ResultWriter:
         """The storage chunks of chunk ``index``'s arrays, encoded as
         :meth:`write` would (``{dataset path: [(chunk offset, bytes)]}``), for
         the datasets whose storage this writer has met already (the others
-        are left to :meth:`write`). Numpy and zlib only, no HDF5 call: another
+        are left to :meth:`write`). Numpy and zlib or ISA-L only, no HDF5 call: another
         thread may encode one chunk while this writer writes another."""
         sl = self._slices[index]
         out = {}

@@ -17,7 +17,7 @@ thread writes the group before, chunk by chunk, and at most one group waits
 in memory, so peak memory is a few chunks whatever the sweep's size. The
 last group's writes come after the last kernel, with a core idle: there a
 second thread encodes every other chunk (gzip: deflated by
-:mod:`squealjax.io.deflate`, zlib releasing the GIL) while the writer
+:mod:`squealjax.io.deflate`, ISA-L or zlib releasing the GIL) while the writer
 writes the one before (the 10^6-point benchmark map's last 7.8-8.6 ms
 became 5.2-7.0 ms). Earlier groups' writes run beside the kernels on the
 same cores, where a second encoder would only take from them.
