@@ -149,6 +149,34 @@ def test_existing_file_is_never_overwritten_silently(map_file, tmp_path):
     assert target.read_bytes() == b"precious"
 
 
+def test_force_replaces_result_files_only(map_file, tmp_path):
+    spec, _ = map_file
+    sweep_file = tmp_path / "map.toml"  # -o given the sweep file by mistake
+    sweep_file.write_text(SPEC_2D)
+    with pytest.raises(ResultFileError, match="not an HDF5 file, so --force does not replace it"):
+        run_sweep(spec, sweep_file, force=True)
+    assert sweep_file.read_text() == SPEC_2D
+    with pytest.raises(ResultFileError, match="is not an HDF5 file; choose another -o"):
+        run_sweep(spec, sweep_file, resume=True)
+    with pytest.raises(ResultFileError, match="is a directory; -o takes the result file's path"):
+        run_sweep(spec, tmp_path, force=True)
+    empty = tmp_path / "empty.h5"
+    empty.touch()
+    assert load(run_sweep(spec, empty, force=True)).complete
+
+
+def test_a_damaged_file_is_named_so_and_force_replaces_it(map_file, tmp_path):
+    # a partial file cut short (a failed copy, a full disk): not "locked"
+    spec, full = map_file
+    damaged = tmp_path / "damaged.h5"
+    damaged.write_bytes(full.read_bytes()[: full.stat().st_size // 3])
+    with pytest.raises(ResultFileError, match="damaged or truncated HDF5 file.*--force to write it afresh"):
+        run_sweep(spec, damaged, resume=True)
+    r = load(run_sweep(spec, damaged, force=True))
+    assert r.complete
+    np.testing.assert_array_equal(r.maps["critical"], load(full).maps["critical"])
+
+
 def test_resume_with_a_different_spec_is_refused(map_file):
     _, path = map_file
     other = parse_spec(SPEC_2D.replace("d = 8.0", "d = 9.0"))

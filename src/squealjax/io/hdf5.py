@@ -141,18 +141,51 @@ def _storage_chunks(shape: tuple[int, ...], trailing: tuple[int, ...], itemsize:
     return tuple(reversed(chunks)) + trailing
 
 
+#: The HDF5 format signature (its superblock's first 8 bytes).
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def has_hdf5_signature(path: Path) -> bool:
+    """Whether ``path`` starts like an HDF5 file: the signature at byte 0,
+    512, 1024, 2048, ... (where the format allows the superblock after a user
+    block), damaged or truncated files included."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            offset = 0
+            while offset + len(HDF5_SIGNATURE) <= size:
+                fh.seek(offset)
+                if fh.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+                    return True
+                offset = 512 if offset == 0 else 2 * offset
+    except OSError:
+        return False
+    return False
+
+
+class _Locked(ResultFileError):
+    """Another process holds the file (HDF5's file lock)."""
+
+
 def _open(path: Path, mode: str) -> h5py.File:
     try:
         return h5py.File(path, mode)
     except BlockingIOError as exc:
-        raise ResultFileError(
+        raise _Locked(
             f"{path} is open for writing by another process (another sweep?); wait for it or write elsewhere"
         ) from exc
     except OSError as exc:
         text = str(exc)
-        if "lock" in text.lower():
-            raise ResultFileError(
+        if "unable to lock file" in text.lower():
+            raise _Locked(
                 f"{path} is locked by another process (another sweep is writing it?); wait for it or write elsewhere"
+            ) from exc
+        if path.is_file() and not has_hdf5_signature(path):
+            raise ResultFileError(f"{path} is not an HDF5 file; choose another -o") from exc
+        if path.is_file() and mode != "w":
+            raise ResultFileError(
+                f"{path} is a damaged or truncated HDF5 file ({text}); it cannot be read or resumed: "
+                "pass --force to write it afresh (its computed chunks are lost) or choose another -o"
             ) from exc
         raise ResultFileError(f"cannot open {path} (mode {mode!r}): {text}") from exc
 
@@ -177,6 +210,8 @@ class ResultWriter:
         """Create ``path`` with every dataset at full size. An existing file is
         refused unless ``force`` (then it is replaced)."""
         path = Path(path)
+        if path.is_dir():
+            raise ResultFileError(f"{path} is a directory; -o takes the result file's path, e.g. {path / 'map.h5'}")
         if path.exists() and not force:
             raise ResultFileError(
                 f"{path} already exists; pass --resume to finish it, --force to replace it, or choose another -o"
@@ -184,8 +219,18 @@ class ResultWriter:
         if not path.parent.exists():
             raise ResultFileError(f"directory {path.parent} does not exist; create it or choose another -o")
         if path.exists():
-            # Replacing a file another writer holds would corrupt its sweep: probe the lock first.
-            _open(path, "r+").close()
+            # --force replaces result files, never anything else (a sweep file given as -o by mistake)
+            if path.stat().st_size and not has_hdf5_signature(path):  # an empty file holds nothing to lose
+                raise ResultFileError(f"{path} exists and is not an HDF5 file, so --force does not replace it; "
+                                      "delete it yourself or choose another -o")
+            # Replacing a file another writer holds would corrupt its sweep: probe the lock first
+            # (a damaged file, which no writer holds, is replaced).
+            try:
+                _open(path, "r+").close()
+            except _Locked:
+                raise
+            except ResultFileError:
+                pass
         f = _open(path, "w")
         try:
             cls._write_layout(f, layout)
