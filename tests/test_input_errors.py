@@ -264,3 +264,50 @@ def test_small_arrays_and_scalars_are_checked_before_anything_is_compiled():
             with pytest.raises(sj.ParameterError, match="'m1' of model 'shin' = 0.0 kg is outside"):
                 getattr(sj, function)("shin", m1=0.0, N=np.linspace(1.0, 50.0, 17))
     assert compiles == []
+
+
+@pytest.mark.parametrize("method", ["auto", "eigenvalues"])
+@pytest.mark.parametrize("size", [1, (1 << 16) + 1])  # checked in Python / in the kernel's loop
+def test_values_beyond_the_magnitude_limit_are_refused(method, size):
+    # k = 1e150 N/m overflowed the quartic's coefficients into NaN, which read as "stable"
+    from squealjax.models._base import MAGNITUDE_LIMIT
+
+    opts = sj.Options(method=method)
+    k = np.full(size, 6e6)
+    k[-1] = 1e150
+    with pytest.raises(sj.ParameterError, match=r"'k' of model 'vonwagner' = 1e\+150 N/m is beyond 1e\+30"):
+        opts.is_stable("vonwagner", k=k)
+    with pytest.raises(sj.ParameterError, match="beyond 1e"):
+        opts.critical_result("vonwagner", "Omega", 1e-2, 1e4, k=k[-1:])
+    with pytest.raises(sj.ParameterError, match="beyond 1e"):
+        opts.critical_result("vonwagner", "Omega", 1e-2, 2 * MAGNITUDE_LIMIT)
+    assert opts.is_stable("vonwagner", k=MAGNITUDE_LIMIT).shape == ()  # the limit itself is allowed
+
+
+@pytest.mark.parametrize("method", ["auto", "eigenvalues"])
+def test_a_margin_that_overflows_is_an_error_not_stable(method):
+    # a user model whose matrices overflow float64 within the limit: k^16
+    def build(p):
+        return (sj.matrix([[1.0, 0.0], [0.0, 1.0]]), sj.matrix([[0.1, 0.0], [0.0, 0.1]]),
+                sj.matrix([[p["k"] ** 16, 1.0], [-1.0, p["k"]]]))
+
+    mdl = sj.Model(name="overflow-k16", title="t", reference="test", ndof=2,
+                   parameters=(sj.Parameter("k", "N/m", 2.0, "stiffness", 0.0),), matrices=build)
+    opts = sj.Options(method=method)
+    assert opts.is_stable(mdl, k=2.0)
+    with pytest.raises(sj.ParameterError, match="no finite stability margin at 1 point.*k=1e\\+25.*overflow"):
+        opts.is_stable(mdl, k=np.array([2.0, 1e25]))
+
+
+def test_eigenvalues_the_closed_forms_overflow_on_come_from_lapack():
+    # extreme but allowed values: the quartic's coefficients overflow, the
+    # balanced state matrix does not (eigenvalues from 0 to 7.9e39 1/s)
+    point = {"h": 52738563667.503265, "r": 1.4392371105915585, "Theta": 4.625452723123883e-10,
+             "k_t": 1.2033854189017441e-14, "d_t": 0.010104958504656597, "k": 7969280.447293084,
+             "d": 9.854498252207245, "N0": 813847424859.1088, "Omega": 85.31590089240923, "mu": 0.39718607394206606}
+    ref = sj.Options(method="eigenvalues")
+    lam = sj.eigenvalues("vonwagner", **point)
+    assert np.isfinite(lam).all()
+    np.testing.assert_array_equal(lam, ref.eigenvalues("vonwagner", **point))
+    ls, lr = sj.least_stable("vonwagner", **point), ref.least_stable("vonwagner", **point)
+    assert np.isfinite(ls.growth_rate) and ls.growth_rate == lr.growth_rate

@@ -96,6 +96,24 @@ def _raise_out_of_bounds(model: Model, values: dict[str, np.ndarray]):
     raise AssertionError("the in-kernel bounds check and Model.check_value disagree")
 
 
+def _refuse_non_finite(model: Model, values: dict[str, np.ndarray], shape: tuple[int, ...], margin: np.ndarray,
+                       at: np.ndarray | None = None) -> None:
+    """Raise ParameterError where a stability margin is NaN (its matrices or
+    eigenvalues overflowed float64), naming the first such point: a NaN
+    margin is not ``> 0``, and a classification must never read it as stable.
+    ``margin``: of every point, or of the flat points ``at``."""
+    bad = np.flatnonzero(np.isnan(np.asarray(margin).reshape(-1)))
+    if not bad.size:
+        return
+    flat = int(bad[0] if at is None else np.asarray(at).reshape(-1)[bad[0]])
+    point = {name: float(np.broadcast_to(v, shape).reshape(-1)[flat]) for name, v in values.items()}
+    raise ParameterError(
+        f"model {model.name!r}: no finite stability margin at {bad.size} point(s), e.g. "
+        + ", ".join(f"{k}={v:.6g}" for k, v in point.items())
+        + ": its matrices or eigenvalues overflow float64 there; parameters are in SI units: check them"
+    )
+
+
 @dataclass(frozen=True)
 class LeastStable:
     """The least-stable eigenvalue at each point (arrays of the points' shape).
@@ -245,6 +263,16 @@ class Options:
                 batching.evaluate(second, (mdl,), values, shape, self.chunk_size, at=declined, spread=True,
                                   min_chunk=batching.FALLBACK_MIN_CHUNK, size_growth=batching.CHEAP_SIZE_GROWTH,
                                   into=into)
+                # the closed forms' coefficient products can overflow (or underflow) where the
+                # parameters' magnitudes are extreme, and LAPACK's balanced state matrix does not:
+                # where they give no finite value, the reference does
+                flat = into if isinstance(into, tuple) else (into,)
+                lost = declined[~np.all([np.isfinite(x[declined]).reshape(declined.size, -1).all(axis=1)
+                                         for x in flat], axis=0)]
+                if lost.size:
+                    reference = (pointwise.eigenvalues, pointwise.least_stable)[which]
+                    batching.evaluate(reference, (mdl,), values, shape, self.chunk_size, at=lost,
+                                      min_chunk=batching.REFERENCE_MIN_CHUNK, into=into)
         return out
 
     def is_stable(self, model: str | Model, /, **params) -> np.ndarray:
@@ -259,7 +287,9 @@ class Options:
         if indicator is not quartic.hurwitz_indicator:
             values, shape = mdl.resolve(params)
             with float64():
-                return batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size) <= 0
+                margin = batching.evaluate(indicator, (mdl,), values, shape, self.chunk_size)
+            _refuse_non_finite(mdl, values, shape, margin)
+            return margin <= 0
         # large arrays' bounds are checked inside the tier-1 kernel (see stability_codes)
         values, shape = mdl.resolve(params, check_max_size=PYTHON_CHECK_MAX_SIZE)
         code, _ = self.stability_codes(mdl, values, shape)
@@ -301,6 +331,7 @@ class Options:
             if open_.size:
                 margin = batching.evaluate(self.indicator(model), (model,), values, shape, self.chunk_size, at=open_,
                                            min_chunk=batching.REFERENCE_MIN_CHUNK)
+                _refuse_non_finite(model, values, shape, margin, at=open_)
                 code[open_] = np.where(margin > 0, quartic.CLASS_UNSTABLE, quartic.CLASS_STABLE)
         return code, counts
 

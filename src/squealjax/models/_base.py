@@ -23,7 +23,6 @@ from squealjax.models.laurent import Laurent
 
 Matrices = tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]
 
-_FLOAT64_MAX = float(np.finfo(np.float64).max)
 
 
 def _order_key(value):
@@ -40,6 +39,16 @@ def _scalar_key(x: float) -> int:
     return bits ^ 0x7FFFFFFFFFFFFFFF if bits < 0 else bits
 
 
+#: The largest magnitude any parameter may have, in its SI unit, whatever its
+#: bounds: the kernels multiply parameters (von Wagner's quartic has ``k^2``
+#: terms, its Hurwitz determinant ``k^3`` ones and their error bounds more),
+#: so values far beyond any brake's (a stiffness of 1e150 N/m) overflow float64
+#: into NaN, which no classification may read as "stable"; at 1e30 even the
+#: largest of those products stays finite. No physical parameter of a brake
+#: model comes near it in SI units: one that does is in the wrong unit.
+MAGNITUDE_LIMIT = 1e30
+
+
 def _bound_key(bound: float, included: bool, upper: bool) -> np.int64:
     """The key of the last value within ``bound`` (a lower bound: values
     pass with ``key >=`` it; ``upper``: with ``key <=`` it): the bound's own
@@ -47,8 +56,8 @@ def _bound_key(bound: float, included: bool, upper: bool) -> np.int64:
     bound stands for the largest finite float64, included. ``-0.0`` and
     ``+0.0`` are one value with two adjacent keys: a bound at zero takes
     both in or leaves both out."""
-    if math.isinf(bound):
-        return np.int64(_scalar_key(math.copysign(_FLOAT64_MAX, bound)))
+    if abs(bound) > MAGNITUDE_LIMIT:  # infinite bounds too: the limit, included
+        return np.int64(_scalar_key(math.copysign(MAGNITUDE_LIMIT, bound)))
     # the lowest and highest key of the bound's value: two for zero (-1, 0), else one
     lowest, highest = (_scalar_key(-0.0), _scalar_key(0.0)) if bound == 0.0 else (_scalar_key(bound),) * 2
     if upper:
@@ -95,10 +104,11 @@ class Parameter:
             )
 
     def contains(self, value: np.ndarray) -> np.ndarray:
-        """Elementwise: is ``value`` within the physical bounds?"""
+        """Elementwise: is ``value`` within the physical bounds (and of at
+        most :data:`MAGNITUDE_LIMIT`)?"""
         lower_ok = value > self.lower if self.lower_open else value >= self.lower
         upper_ok = value < self.upper if self.upper_open else value <= self.upper
-        return lower_ok & upper_ok
+        return lower_ok & upper_ok & (abs(value) <= MAGNITUDE_LIMIT)
 
     def finite_and_contains(self, value):
         """Elementwise ``isfinite(value) & contains(value)`` for the kernels
@@ -108,8 +118,8 @@ class Parameter:
         change, so the kernels' check answers as :meth:`check_value`'s numpy
         comparisons do at every value: NaN, +-inf, -0.0, subnormals and the
         bounds themselves (a test checks them against numpy). An infinite
-        bound becomes the largest finite float64, inclusive, which rejects the
-        infinities; NaN's keys lie beyond them. Measured in the tier-1
+        bound (or one beyond :data:`MAGNITUDE_LIMIT`) becomes that limit,
+        inclusive, which rejects the infinities; NaN's keys lie beyond them. Measured in the tier-1
         program (2^20 von Wagner points, six varying parameters, 2 devices):
         ``isfinite`` and the float comparisons cost ~0.45 ms there (3.02-3.23
         ms against 2.63-2.66 unchecked), these keys nothing measurable
@@ -204,6 +214,11 @@ class Model:
         inside = p.contains(value)
         if not np.all(inside):
             bad = value[~inside].flat[0] if value.ndim else value
+            if abs(bad) > MAGNITUDE_LIMIT and p.contains(np.array(math.copysign(MAGNITUDE_LIMIT, bad))):
+                raise ParameterError(
+                    f"{label} = {float(bad)!r} {p.unit} is beyond {MAGNITUDE_LIMIT:g} in magnitude, where the "
+                    "kernels' float64 products overflow; parameters are in SI units: check the unit"
+                )
             raise ParameterError(
                 f"{label} = {float(bad)!r} {p.unit} is outside its physical range {p.bounds_text()}"
             )
