@@ -426,6 +426,11 @@ def test_progress_bar_shows_the_file_name_as_written():
     # the label is the output's file name, which may hold brackets
     from squealjax.cli import _ProgressBar
 
+    from rich.progress import BarColumn, MofNCompleteColumn, TimeRemainingColumn
+
     bar = _ProgressBar(10, "map[v2].h5", quiet=True)._bar
     task = bar.tasks[0]
     assert bar.columns[0].render(task).plain == "map[v2].h5"
+    # and the rest of the bar: points done of all, rate, elapsed time and ETA
+    kinds = [type(c) for c in bar.columns]
+    assert kinds[1:3] == [BarColumn, MofNCompleteColumn] and kinds[-1] is TimeRemainingColumn

@@ -1,4 +1,4 @@
-"""A real sweep process killed mid-run (SIGKILL, SIGINT) leaves a readable
+"""A real sweep process killed mid-run (SIGKILL, SIGINT, SIGTERM) leaves a readable
 file that --resume completes with results identical to an uninterrupted run."""
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def reference(tmp_path_factory):
     return load(path)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill-9", "ctrl-c"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM], ids=["kill-9", "ctrl-c", "sigterm"])
 def test_interrupted_sweep_resumes_identically(tmp_path, reference, sig):
     spec_path = tmp_path / "spec.toml"
     spec_path.write_text(SPEC)
@@ -103,9 +103,9 @@ def test_interrupted_sweep_resumes_identically(tmp_path, reference, sig):
     os.kill(proc.pid, sig)  # delivered (SIGINT: handled) once it runs again
     os.kill(proc.pid, signal.SIGCONT)
     _, err = proc.communicate(timeout=60)
-    if sig == signal.SIGINT:
-        assert proc.returncode == 130, (err, f"stopped at {frac:.0%} done; child's signals: {state}")
-        assert "--resume" in err
+    if sig in (signal.SIGINT, signal.SIGTERM):  # SIGTERM: a batch scheduler's or timeout's stop, the same message
+        assert proc.returncode == 128 + sig, (err, f"stopped at {frac:.0%} done; child's signals: {state}")
+        assert "interrupted:" in err and "--resume" in err
     else:
         assert proc.returncode == -signal.SIGKILL
 

@@ -252,6 +252,9 @@ def test_load_spec_reads_files_and_names_bad_paths(tmp_path):
     binary.write_bytes(b"\xff\xfe\x00model")
     with pytest.raises(SpecError, match=r"binary\.toml' is not UTF-8 text"):
         load_spec(binary)
+    bom = tmp_path / "notepad.toml"  # saved with a byte-order mark: the same sweep
+    bom.write_bytes(b"\xef\xbb\xbf" + EXAMPLE.encode())
+    assert load_spec(bom).text == EXAMPLE and load_spec(bom).digest == s.digest
     bad = tmp_path / "bad.toml"
     bad.write_text(EXAMPLE.replace("num = 50", "num = 0"), encoding="utf-8")
     with pytest.raises(SpecError, match=rf"^{bad}: axes\.mu\.num"):

@@ -7,7 +7,10 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -370,7 +373,8 @@ class _ProgressBar:
 
         console = Console(stderr=True)
         self._bar = Progress(
-            TextColumn("{task.description}", markup=False), BarColumn(),  # a file name, not Rich markup MofNCompleteColumn(),
+            TextColumn("{task.description}", markup=False),  # a file name, not Rich markup
+            BarColumn(), MofNCompleteColumn(),
             TextColumn("points  {task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
             console=console, disable=quiet or not console.is_terminal, transient=False,
         )
@@ -429,11 +433,21 @@ def sweep_command(
         _check_cluster_args(scheduler, workers)
         _import_distributed()  # before parsing: the install hint comes first
     spec = load_spec(spec_path)
+    terminated = []
+
+    def on_sigterm(signum, frame):  # a batch scheduler's or timeout's stop: as Ctrl-C, with its message
+        terminated.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm) if threading.current_thread() is threading.main_thread() else None
     try:
         _run_one(spec, output, resume=resume, force=force, quiet=quiet, scheduler=scheduler, workers=workers)
     except SweepInterrupted as exc:
         typer.echo(str(exc), err=True)
-        raise typer.Exit(130) from None
+        raise typer.Exit(TERMINATED if terminated else INTERRUPTED) from None
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     typer.echo(f"wrote {output} ({spec.size} points)")
 
 
@@ -619,9 +633,25 @@ def bench_command(
     benchmark.main(argv)
 
 
-def main() -> None:  # pragma: no cover - console entry point
-    app()
+#: Exit statuses of an interrupted sweep: Ctrl-C (SIGINT) and SIGTERM, as a shell reports them.
+INTERRUPTED, TERMINATED = 128 + signal.SIGINT, 128 + signal.SIGTERM
+
+
+def main() -> None:  # pragma: no cover - console entry point (tests run it in subprocesses)
+    """The ``squealjax`` command. An interrupted sweep exits at once, without
+    the interpreter's teardown: its file is closed by then, but XLA may still
+    be compiling or computing on its own threads, and tearing the interpreter
+    down under them segfaulted (3 of 4 interrupts during a first compilation,
+    after the message, with exit status -11 instead of 130)."""
+    try:
+        app()
+    except SystemExit as exc:
+        if exc.code in (INTERRUPTED, TERMINATED):
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(exc.code)
+        raise
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(app())
+    main()

@@ -267,7 +267,7 @@ def read_text_file(path: str | Path, kind: str) -> str:
     """The UTF-8 text of ``path``; SpecError naming the ``kind`` of file and the path otherwise."""
     p = Path(path)
     try:
-        return p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8-sig")  # a byte-order mark (Notepad) is not TOML: dropped
     except FileNotFoundError:
         raise SpecError(f"{kind} {str(p)!r} does not exist; check the path") from None
     except IsADirectoryError:
