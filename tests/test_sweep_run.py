@@ -213,6 +213,24 @@ def test_file_held_by_another_writer_is_refused(tmp_path):
         holder.wait()
 
 
+@pytest.mark.parametrize("calibrate", [True, False])
+def test_plan_refuses_what_the_sweep_refuses_in_any_chunk(calibrate):
+    # the derived value leaves its range only in a late chunk (mu > 0.9)
+    from squealjax.sweep.run import plan
+
+    spec = parse_spec("""
+model = "vonwagner"
+outputs = ["growth_rate"]
+chunk_size = 4
+[axes]
+mu = { start = 0.1, stop = 1.0, num = 40 }
+[derived]
+N0 = "1800 / (0.9 - mu)"
+""")
+    with pytest.raises(SpecError, match=r"derived\.N0 .* at the grid point mu = 0\.9"):
+        plan(spec, calibrate=calibrate)
+
+
 def test_derived_value_out_of_range_fails_before_writing(tmp_path):
     spec = parse_spec(SPEC_2D.replace('N0 = "1800 / mu"', 'N0 = "1800 * (mu - 0.5)"'))
     with pytest.raises(SpecError, match="N0"):

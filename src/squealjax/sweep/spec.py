@@ -244,8 +244,10 @@ class SweepSpec:
         """sha256 hex digest of :meth:`canonical` as sorted, compact JSON.
 
         Equal for files that differ only in comments, whitespace, key order
-        inside tables, title/description/plot, or how equal axis values are
-        written; different when anything that changes the results changes.
+        inside tables (but not ``[derived]``'s, hashed in file order, nor the
+        order of ``outputs``), title/description/plot, or how equal axis
+        values are written; different when anything that changes the results
+        changes.
         """
         blob = json.dumps(self.canonical(), sort_keys=True, separators=(",", ":"), allow_nan=False)
         return hashlib.sha256(blob.encode()).hexdigest()
