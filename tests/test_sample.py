@@ -128,3 +128,8 @@ def test_samples_outside_physical_range_fail_before_running(tmp_path):
     assert not (tmp_path / "x.h5").exists()
     with pytest.raises(SpecError, match="sample"):
         grid.check_grid(s)
+
+
+def test_more_samples_than_an_axis_may_hold_are_refused():
+    with pytest.raises(SpecError, match=r"sample\.n: is 1000000000; at most 100000000 samples"):
+        spec(n=1_000_000_000)

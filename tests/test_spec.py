@@ -165,6 +165,9 @@ MALFORMED = [
     (replace("num = 50", "num = -3"), r"axes\.mu\.num: must be an integer >= 1, got -3"),
     (replace("num = 50", "num = true"), r"axes\.mu\.num: .*\(a boolean\)"),
     (replace("num = 50", "num = 1_000_000_000"), r"axes\.mu\.num: is 1000000000; at most"),
+    # each axis allowed, the grid not: it would not fit in memory
+    (replace("num = 40,", "num = 400_000,").replace("num = 50", "num = 400_000"),
+     r"axes: the grid has 4\.8e\+11 points \(mu 400000 x k 400000 x r 3\); at most 1e\+11 .*split the study"),
     (replace("num = 50 }", "num = 50, step = 2 }"), r"axes\.mu\.step: unknown key 'step'; valid keys in \[axes\.mu\]: start, stop"),
     (replace("start = 0.1, stop = 1.0, num = 50", "start = 0.1, num = 50"), r"axes\.mu\.stop: missing"),
     (replace("start = 0.1, stop = 1.0", 'start = "a", stop = 1.0'), r"axes\.mu\.start: must be a number"),

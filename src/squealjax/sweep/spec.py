@@ -39,6 +39,11 @@ from squealjax.sweep.sample import SAMPLE_AXIS, Distribution, SampleSpec
 DEFAULT_CHUNK_SIZE = 65536
 #: Most values one axis may have (its values are held in memory).
 MAX_AXIS_POINTS = 100_000_000
+#: Most grid points of one sweep file: its chunk table (a few hundred bytes a
+#: chunk of 65536 points) and the file's progress datasets are held whole;
+#: 10^11 points take ~1.5 million chunks (and ~1.5 hours at 2e7 critical
+#: speeds a second on 2 cores). Larger studies are several sweep files.
+MAX_POINTS = 10**11
 #: Version of the canonical form hashed by :attr:`SweepSpec.digest`.
 DIGEST_FORMAT = 1
 
@@ -469,6 +474,11 @@ class _Parser:
             values = np.arange(sample.n, dtype=np.float64)
             values.setflags(write=False)
             axes.append(Axis(SAMPLE_AXIS, values, "index"))
+        points = math.prod(len(a) for a in axes)
+        if points > MAX_POINTS:
+            shape = " x ".join(f"{a.name} {len(a)}" for a in axes)
+            raise self.error("axes", f"the grid has {points:.3g} points ({shape}); at most {MAX_POINTS:.0e} are "
+                             "allowed in one sweep file: use fewer points or split the study into several files")
         varying_names = [a.name for a in axes] + (list(sample.names) if sample else [])
 
         raw_derived = self.table(doc.get("derived", {}), "derived", None)
@@ -572,8 +582,8 @@ class _Parser:
         if "n" not in raw:
             raise self.error("sample.n", "missing; give the number of samples, e.g. n = 10000")
         n = self.integer(raw["n"], "sample.n", 1)
-        if n > 2**32:
-            raise self.error("sample.n", f"must be at most 2**32, got {n}")
+        if n > MAX_AXIS_POINTS:  # the sample index is an axis, held in memory as one
+            raise self.error("sample.n", f"is {n}; at most {MAX_AXIS_POINTS} samples are allowed")
         seed = self.integer(raw.get("seed", 0), "sample.seed", 0)
         operating = None
         if "operating" in raw:
