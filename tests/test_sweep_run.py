@@ -180,7 +180,8 @@ def test_a_damaged_file_is_named_so_and_force_replaces_it(map_file, tmp_path):
 def test_resume_with_a_different_spec_is_refused(map_file):
     _, path = map_file
     other = parse_spec(SPEC_2D.replace("d = 8.0", "d = 9.0"))
-    with pytest.raises(ResultFileError, match="different sweep spec"):
+    # and the message says what differs (the file keeps its spec's text)
+    with pytest.raises(ResultFileError, match=r"different sweep spec.*it differs in: params\.d \(8\.0 in the file, 9\.0 now\)$"):
         run_sweep(other, path, resume=True)
 
 

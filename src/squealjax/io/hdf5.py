@@ -167,6 +167,16 @@ class _Locked(ResultFileError):
     """Another process holds the file (HDF5's file lock)."""
 
 
+class SpecMismatch(ResultFileError):
+    """:meth:`ResultWriter.resume` of a file another sweep spec wrote;
+    ``stored_spec``: that spec's TOML text (the file's ``spec`` attribute),
+    for the caller to say what differs."""
+
+    def __init__(self, message: str, stored_spec: str | None):
+        super().__init__(message)
+        self.stored_spec = stored_spec
+
+
 def _open(path: Path, mode: str) -> h5py.File:
     try:
         return h5py.File(path, mode)
@@ -308,9 +318,11 @@ class ResultWriter:
             if f.attrs.get("format") != FORMAT_NAME or "_progress" not in f:
                 raise ResultFileError(f"{path} is not a squealjax result file; choose another -o or pass --force")
             if f.attrs.get("spec_digest") != digest:
-                raise ResultFileError(
+                stored = f.attrs.get("spec")
+                raise SpecMismatch(
                     f"{path} was written by a different sweep spec (digest {f.attrs.get('spec_digest')!r}); "
-                    "resume with the spec that created it, or pass --force to start over"
+                    "resume with the spec that created it, or pass --force to start over",
+                    _decode(stored) if stored is not None else None,
                 )
         except BaseException:
             f.close()

@@ -37,15 +37,15 @@ import numpy as np
 from squealjax import __version__
 from squealjax.analysis import Options
 from squealjax.devices import compute_devices
-from squealjax.errors import SquealjaxError
-from squealjax.io.hdf5 import Dataset, Layout, ResultWriter
+from squealjax.errors import ResultFileError, SquealjaxError
+from squealjax.io.hdf5 import Dataset, Layout, ResultWriter, SpecMismatch
 from squealjax.kernels import state
 from squealjax.onset import FIELDS as HOPF_FIELDS
 from squealjax.onset import MAX_CHANGES, hopf_with
 from squealjax.derivatives import sensitivity_with
 from squealjax.sweep import grid
 from squealjax.sweep.sample import SAMPLE_AXIS
-from squealjax.sweep.spec import SENSITIVITY_PREFIX, SweepSpec
+from squealjax.sweep.spec import SENSITIVITY_PREFIX, SweepSpec, parse_spec
 
 OUTPUT_UNITS = {"growth_rate": "1/s", "frequency": "Hz", "damping_ratio": "-", "stable": "-"}
 OUTPUT_NAMES = {
@@ -338,7 +338,10 @@ def run_sweep(
     if resume and force:
         raise SquealjaxError("--resume and --force contradict each other: choose one")
     if resume and out.exists():
-        writer = ResultWriter.resume(out, spec.digest)
+        try:
+            writer = ResultWriter.resume(out, spec.digest)
+        except SpecMismatch as exc:
+            raise ResultFileError(f"{exc}{_spec_difference(exc.stored_spec, spec)}") from None
     else:
         if resume:
             raise SquealjaxError(f"{out} does not exist, so there is nothing to resume; run without --resume")
@@ -406,6 +409,43 @@ def run_sweep(
     finally:
         writer.close()
     return out
+
+
+def _spec_difference(stored_text: str | None, spec: SweepSpec) -> str:
+    """``"; it differs in: ..."`` naming the canonical entries (what the
+    digest hashes) in which the file's own spec and ``spec`` differ, or ""
+    where the file's spec cannot be read."""
+    if not stored_text:
+        return ""
+    try:
+        stored = parse_spec(stored_text, "<stored>").canonical()
+    except SquealjaxError:  # another version's spec: the digest says enough
+        return ""
+    new = spec.canonical()
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out.update(flat(v, f"{prefix}{k}."))
+            elif isinstance(v, list) and v and all(isinstance(x, dict) and "name" in x for x in v):
+                for x in v:  # the axes, by name
+                    out.update(flat({n: y for n, y in x.items() if n != "name"}, f"{prefix}{k}.{x['name']}."))
+            else:
+                out[f"{prefix}{k}"] = v
+        return out
+
+    a, b = flat(stored), flat(new)
+    keys = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+    if not keys:
+        return ""
+
+    def show(key):
+        if key.endswith(".sha256"):
+            return f"{key[: -len('.sha256')]} (its values)"
+        return f"{key} ({a.get(key, '(none)')!r} in the file, {b.get(key, '(none)')!r} now)"
+
+    return "; it differs in: " + ", ".join(show(k) for k in keys)
 
 
 def _branch_order(writer: ResultWriter, spec: SweepSpec) -> np.ndarray:
