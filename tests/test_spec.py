@@ -124,6 +124,13 @@ def add(section, line):
 MALFORMED = [
     # TOML and the top level
     ("model = \n" + EXAMPLE, r"invalid TOML: .*line 1"),
+    # tomllib's words for two common slips, with the line and what to do
+    (replace("mu = { start = 0.1, stop = 1.0, num = 50 }",
+             "mu = { start = 0.1, stop = 1.0, num = 50 }\nmu = { start = 0.1, stop = 1.0, num = 60 }"),
+     r"invalid TOML: Cannot overwrite a value .* in line \d+: 'mu = \{ start = 0\.1, stop = 1\.0, num = 60 \}'; "
+     r"a key or table is given twice"),
+    (replace("mu = { start = 0.1, stop = 1.0, num = 50 }", "mu = {\n  start = 0.1, stop = 1.0, num = 50 }"),
+     r"invalid TOML: .* in line \d+: 'mu = \{'; an inline table \{ \.\.\. \} must be written on one line"),
     (add(None, 'color = "red"'), r"color: unknown key 'color'; valid keys: title, description, model"),
     (replace('model = "vonwagner"\n', ""), r"model: missing; .*valid: hoffmann, popp"),
     (replace('model = "vonwagner"', 'model = "wagner"'), r"model: unknown model 'wagner'; valid models: hoffmann"),

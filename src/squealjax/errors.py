@@ -30,3 +30,27 @@ class SpecError(SquealjaxError, ValueError):
 
 class ResultFileError(SquealjaxError, OSError):
     """An HDF5 result file that cannot be created, resumed or read."""
+
+
+def describe_toml_error(exc: Exception, text: str) -> str:
+    """tomllib's message for ``text``, with the line it points at and, for
+    the mistakes its wording leaves obscure, what to do: a key or table given
+    twice ("Cannot overwrite a value"), an inline table ``{ ... }`` spread
+    over several lines (TOML wants it on one)."""
+    import re
+
+    message = str(exc)
+    hints = []
+    at = re.search(r"\(at line (\d+), column \d+\)", message)
+    line = ""
+    if at:
+        lines = text.splitlines()
+        n = int(at.group(1))
+        if 1 <= n <= len(lines):
+            line = lines[n - 1].strip()
+    if message.startswith(("Cannot overwrite a value", "Cannot declare")):
+        hints.append("a key or table is given twice; give each once")
+    elif line.endswith("{") or ("{" in line and "}" not in line) or message.startswith("Unclosed inline table"):
+        hints.append("an inline table { ... } must be written on one line")
+    shown = f" in line {at.group(1)}: {line!r}" if line else ""
+    return message + shown + ("; " + "; ".join(hints) if hints else "")

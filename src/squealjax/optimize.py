@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from squealjax.errors import ResultFileError, SpecError, SquealjaxError
+from squealjax.errors import ResultFileError, SpecError, SquealjaxError, describe_toml_error
 from squealjax.kernels.critical import Status
 from squealjax.models import Model
 from squealjax.models import model as lookup_model
@@ -219,7 +219,7 @@ class _ProblemParser(_Parser):
         try:
             doc = tomllib.loads(self.text)
         except tomllib.TOMLDecodeError as exc:
-            raise self.error(None, f"invalid TOML: {exc}") from None
+            raise self.error(None, f"invalid TOML: {describe_toml_error(exc, self.text)}") from None
         self.known_keys(doc, None, TOP_KEYS)
 
         title = self.string(doc["title"], "title") if "title" in doc else None

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from squealjax.errors import ParameterError, SpecError, UnknownModelError
+from squealjax.errors import ParameterError, SpecError, UnknownModelError, describe_toml_error
 from squealjax.io.hdf5 import COMPRESSION
 from squealjax.kernels.critical import Search
 from squealjax.models import Model
@@ -402,7 +402,7 @@ class _Parser:
         try:
             doc = tomllib.loads(self.text)
         except tomllib.TOMLDecodeError as exc:
-            raise self.error(None, f"invalid TOML: {exc}") from None
+            raise self.error(None, f"invalid TOML: {describe_toml_error(exc, self.text)}") from None
         self.known_keys(doc, None, TOP_KEYS)
 
         title = self.string(doc["title"], "title") if "title" in doc else None

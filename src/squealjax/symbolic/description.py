@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from squealjax.errors import describe_toml_error
 from squealjax.symbolic.errors import DescriptionError
 
 #: names a description may not use for its own parameters, coordinates, ...
@@ -446,7 +447,7 @@ def load_description(path: str | Path) -> Description:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise DescriptionError(f"{path}: not valid TOML ({exc})") from None
+        raise DescriptionError(f"{path}: not valid TOML ({describe_toml_error(exc, text)})") from None
     return parse_description(data, source=str(path))
 
 
