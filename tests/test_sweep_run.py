@@ -165,6 +165,24 @@ def test_force_replaces_result_files_only(map_file, tmp_path):
     assert load(run_sweep(spec, empty, force=True)).complete
 
 
+def test_unwritable_outputs_say_why_in_a_line(tmp_path, monkeypatch):
+    spec = parse_spec(SPEC_LOCUS)
+    not_a_dir = tmp_path / "spec.toml"
+    not_a_dir.write_text(SPEC_LOCUS)
+    with pytest.raises(ResultFileError, match=r"spec\.toml is a file, not a directory; choose another -o"):
+        run_sweep(spec, not_a_dir / "x.h5")
+    locked = tmp_path / "ro"
+    locked.mkdir()
+    import errno
+
+    def refuse(*args, **kwargs):  # as a read-only directory answers (the tests may run as root)
+        raise PermissionError(errno.EACCES, "Unable to synchronously create file (unable to open file: ... o_flags = 242)")
+
+    monkeypatch.setattr(h5py, "File", refuse)
+    with pytest.raises(ResultFileError, match=r"^cannot create .*x\.h5: Permission denied; check that its directory"):
+        run_sweep(spec, locked / "x.h5")
+
+
 def test_a_damaged_file_is_named_so_and_force_replaces_it(map_file, tmp_path):
     # a partial file cut short (a failed copy, a full disk): not "locked"
     spec, full = map_file

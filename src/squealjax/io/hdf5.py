@@ -197,7 +197,10 @@ def _open(path: Path, mode: str) -> h5py.File:
                 f"{path} is a damaged or truncated HDF5 file ({text}); it cannot be read or resumed: "
                 "pass --force to write it afresh (its computed chunks are lost) or choose another -o"
             ) from exc
-        raise ResultFileError(f"cannot open {path} (mode {mode!r}): {text}") from exc
+        # h5py's text repeats HDF5's flags; the system's reason says it all
+        reason = os.strerror(exc.errno) if isinstance(getattr(exc, "errno", None), int) else text
+        raise ResultFileError(f"cannot {'create' if mode == 'w' else 'open'} {path}: {reason}; "
+                              "check that its directory exists and is writable, or choose another -o") from exc
 
 
 class ResultWriter:
@@ -228,6 +231,8 @@ class ResultWriter:
             )
         if not path.parent.exists():
             raise ResultFileError(f"directory {path.parent} does not exist; create it or choose another -o")
+        if not path.parent.is_dir():
+            raise ResultFileError(f"{path.parent} is a file, not a directory; choose another -o")
         if path.exists():
             # --force replaces result files, never anything else (a sweep file given as -o by mistake)
             if path.stat().st_size and not has_hdf5_signature(path):  # an empty file holds nothing to lose
