@@ -370,9 +370,12 @@ def test_spread_kernels_call_no_lapack(name):
     assert "eig" in _kernel_primitives(pointwise.eigenvalues, (mdl,), mdl)
     for fn in (quartic.hurwitz_class, quartic.hurwitz_class_checked, quartic.hurwitz_class_1b,
                quartic.hurwitz_class_refined, pair_roots.eigenvalues,
-               pair_roots.least_stable, pair_roots.fast_eigenvalues, pair_roots.general_eigenvalues,
-               pair_roots.fast_least_stable, pair_roots.general_least_stable):
+               pair_roots.least_stable, pair_roots.fast_eigenvalues, pair_roots.fast_least_stable):
         assert not LAPACK_PRIMITIVES & _kernel_primitives(fn, (mdl,), mdl), fn.__name__
+    # the eigenvalues' second pass takes LAPACK's roots where its own have not
+    # converged, so the API runs it unspread (test_pair_roots checks the call)
+    for fn in (pair_roots.general_eigenvalues, pair_roots.general_least_stable):
+        assert "eig" in _kernel_primitives(fn, (mdl,), mdl), fn.__name__
     over = next(p for p in ("Omega", "mu", "alpha") if p in mdl.parameter_names)
     scan = tuple(float(x) for x in sj.Options().search.scan(1e-2, 1e4))
     for fn in (critical_hurwitz.critical_point_hurwitz, critical_hurwitz.critical_point_hurwitz_h3,
@@ -484,9 +487,16 @@ def test_looped_chunks_compute_what_plain_ones_do(name):
     if declined.size:
         np.testing.assert_array_equal(api[declined], batching.evaluate(
             pair_roots.general_eigenvalues, (mdl,), values, shape, 256, at=declined))
-        # and the one-program kernel (both paths in one loop body) agrees to rounding
+        # and the one-program kernel (both paths in one loop body, no LAPACK)
+        # agrees to rounding, except where the second pass found its Newton
+        # step unconverged and took LAPACK's roots: the defective pairs, where
+        # either is only known to a double root's sqrt(eps)
         whole = batching.evaluate(pair_roots.eigenvalues, (mdl,), values, shape, 256, looped=True)
-        assert np.max(np.abs(whole - api) / scale) < 1e-14
+        replaced = np.max(np.abs(whole - api), axis=-1) / scale[:, 0] >= 1e-14
+        assert not replaced[trusted].any()
+        ref = sj.Options(method="eigenvalues").eigenvalues(name, **{k: v for k, v in values.items() if v.ndim})
+        dist = np.array([R.match_distance(api[i], ref[i]) for i in np.flatnonzero(replaced)]) / scale[replaced, 0]
+        assert dist.size == 0 or dist.max() <= 1e-6
     codes = {lp: batching.evaluate(quartic.hurwitz_class_checked, (mdl,), values, shape, 256, looped=lp)
              for lp in (False, True)}
     np.testing.assert_array_equal(codes[True], codes[False])

@@ -189,14 +189,18 @@ def test_api_runs_the_general_path_only_on_declined_points(monkeypatch):
     calls = []
     evaluate = batching.evaluate
 
+    spread = {}
+
     def recording(point_fn, *args, **kwargs):
         at = kwargs.get("at")
         calls.append((point_fn.__name__, None if at is None else len(at)))
+        spread[point_fn.__name__] = kwargs.get("spread", False)
         return evaluate(point_fn, *args, **kwargs)
 
     monkeypatch.setattr(batching, "evaluate", recording)
     lam = sj.eigenvalues("hoffmann", **{k: v.reshape(20, 15) for k, v in p.items()})
     assert calls == [("fast_eigenvalues_checked", None), ("general_eigenvalues", 150)]
+    assert spread == {"fast_eigenvalues_checked": True, "general_eigenvalues": False}  # LAPACK: one device
     assert lam.shape == (20, 15, 4)
     lam = lam.reshape(300, 4)
     ref = np.stack([R.eigvals_scipy(R.state_matrix(*R.matrices("hoffmann", {k: v[i] for k, v in p.items()})))
@@ -262,3 +266,26 @@ def test_widely_separated_modes_take_the_fast_path():
     lam = np.asarray(jax.jit(jax.vmap(PR.eigenvalues_matrices))(M, D, K))
     ref = R.eigvals_scipy(R.state_matrix(M, D, K))
     assert (R.match_distance(lam, ref) / np.abs(ref).max(-1)).max() <= RTOL
+
+
+def test_api_takes_lapacks_roots_where_the_general_path_has_not_converged():
+    # a von Wagner point with its parameters 10^-4..10^4 times the defaults:
+    # the fast path declines it, and the general factorisation's one Newton
+    # step leaves two nearly equal-frequency pairs split 1.5e-9 of the largest
+    # root off (where LAPACK, on the balanced state matrix, is within 4.5e-15)
+    point = {"h": 6.806853669143144e-05, "r": 0.0009583732821826325, "Theta": 0.0001254682700675205,
+             "k_t": 178531415043.41327, "d_t": 2.8862168333847433e-05, "k": 585795.4290320072,
+             "d": 0.04788582287885208, "N0": 0.5555655481509487, "mu": 0.9262466700533488,
+             "Omega": 0.005869371692210188}
+    mdl = sj.model("vonwagner")
+    full = mdl.complete({k: jnp.float64(v) for k, v in mdl.resolve(point)[0].items()})
+    M, D, K = mdl.build(full)
+    assert not bool(PR.pair_roots(M, D, K)[2])  # the general path's point
+    ref = sj.Options(method="eigenvalues").eigenvalues("vonwagner", **point)
+    scale = np.abs(ref).max()
+    unchecked = np.asarray(PR._general(M, D, K))
+    assert np.abs(np.sort_complex(unchecked) - np.sort_complex(ref)).max() > 1e-10 * scale  # the case is real
+    lam = sj.eigenvalues("vonwagner", **point)
+    np.testing.assert_allclose(np.sort_complex(lam), np.sort_complex(ref), rtol=0, atol=1e-13 * scale)
+    ls = sj.least_stable("vonwagner", **point)
+    assert abs(ls.growth_rate - ref.real.max()) <= 1e-13 * scale

@@ -260,7 +260,9 @@ class Options:
             declined = np.flatnonzero(~trusted.reshape(-1))
             if declined.size:
                 into = tuple(_flat_view(x, shape) for x in out) if isinstance(out, tuple) else _flat_view(out, shape)
-                batching.evaluate(second, (mdl,), values, shape, self.chunk_size, at=declined, spread=True,
+                # not spread: the general path takes LAPACK's roots where its own have not
+                # converged (pair_roots._general_or_reference)
+                batching.evaluate(second, (mdl,), values, shape, self.chunk_size, at=declined,
                                   min_chunk=batching.FALLBACK_MIN_CHUNK, size_growth=batching.CHEAP_SIZE_GROWTH,
                                   into=into)
                 # the closed forms' coefficient products can overflow (or underflow) where the

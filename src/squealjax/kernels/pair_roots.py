@@ -23,7 +23,9 @@ both refined roots the Newton step is below a quarter of the distance
 ``eps * rho``, ``rho`` the largest root modulus. Elsewhere (real roots,
 overdamped modes, a singular K, coalescing pairs, a failed closed form) the
 point takes :func:`squealjax.kernels.quartic.quartic_roots` with the
-refinement, the general real factorisation. Measured on random points of
+refinement, the general real factorisation, whose one Newton step is
+checked in turn (:func:`_general_or_reference`: LAPACK's roots where it has
+not converged to :data:`TRUSTED_ERROR`). Measured on random points of
 the built-in models (``tests/test_pair_roots.py``): this path takes all
 of von Wagner's, Shin's, Hoffmann's and Popp's, 99% of Popp's with
 preload, and 87-99.9% over much wider ranges (overdamped and real roots
@@ -59,7 +61,7 @@ from squealjax.kernels import quartic, state
 from squealjax.kernels.quartic import _cabs2, _div, _one, _stage
 
 __all__ = [
-    "FALLBACK_BUFFER", "NEWTON_STEPS_CUBIC", "eigenvalues", "eigenvalues_matrices", "fast_eigenvalues",
+    "FALLBACK_BUFFER", "NEWTON_STEPS_CUBIC", "TRUSTED_ERROR", "eigenvalues", "eigenvalues_matrices", "fast_eigenvalues",
     "fast_least_stable", "general_eigenvalues", "general_least_stable", "least_stable", "pair_roots",
 ]
 
@@ -70,6 +72,11 @@ NEWTON_STEPS_CUBIC = 6
 #: Points the general path handles per pass of its loop (it gathers them).
 FALLBACK_BUFFER = 64
 _EPS2 = float(jnp.finfo(jnp.float64).eps) ** 2
+#: The general path's roots are trusted where each refined root's error
+#: estimate (the Newton step's quadratic truncation, and its rounding bound)
+#: is at most this fraction of the largest root's modulus: the eigenvalues'
+#: accuracy is 1e-10 of it, with a margin of 10; elsewhere LAPACK's are taken.
+TRUSTED_ERROR = 1e-11
 
 
 def _resolvent_root(e2, e1, e0, d, one):
@@ -155,6 +162,45 @@ def _general(M, D, K):
     return quartic.quartic_roots(M, D, K, refine=True)
 
 
+def _general_or_reference(M, D, K):
+    """:func:`squealjax.kernels.quartic.quartic_roots` with the refinement,
+    and LAPACK's eigenvalues of the state matrix where that one Newton step
+    has not converged: a root's step's quadratic-truncation estimate
+    ``3 |step|^2 / g`` (``g`` its distance to the nearest other root), or its
+    rounding bound, above :data:`TRUSTED_ERROR` of the largest root, or a
+    value that is not finite (overflowing coefficients). Measured at von
+    Wagner points with every parameter at its default times 10^U(-4, 4): 47
+    of 10^5 points' general-path roots were off by 1e-10 to 1.7e-8 of the
+    largest (two pairs of nearly equal frequency, whose quartic factors badly
+    while the balanced state matrix separates them to 4.5e-15). Under
+    ``vmap`` both run on every point of this pass, which takes only the
+    points the fast path declines; it calls LAPACK, so it is not spread
+    over devices."""
+    M, D, K = quartic._inputs(M, D, K, tie=True)
+    a, _ = quartic._coefficients_and_sums(M, D, K)
+    re0, im0, _ = quartic._roots_unsorted(a)
+    re, im, errs = quartic._refine(re0, im0, M, D, K, _one(a[0]))
+    rho2 = None
+    for r, i in zip(re, im):
+        m2 = r * r + i * i
+        rho2 = m2 if rho2 is None else jnp.maximum(rho2, m2)
+    ok = rho2 > 0
+    for k in range(4):
+        gap2 = None
+        for j in range(4):
+            if j != k:
+                d2 = (re0[k] - re0[j]) ** 2 + (im0[k] - im0[j]) ** 2
+                gap2 = d2 if gap2 is None else jnp.minimum(gap2, d2)
+        s2 = (re[k] - re0[k]) ** 2 + (im[k] - im0[k]) ** 2
+        ok = (ok & jnp.isfinite(re[k]) & jnp.isfinite(im[k])
+              & (9.0 * s2 * s2 <= TRUSTED_ERROR * TRUSTED_ERROR * rho2 * gap2)
+              & (errs[k] * errs[k] <= TRUSTED_ERROR * TRUSTED_ERROR * rho2))
+    re, im = quartic._sort4(re, im)
+    roots = jnp.stack([jax.lax.complex(r, i) for r, i in zip(re, im)], axis=-1)
+    reference = state.eigenvalues(state.state_matrix(M, D, K))
+    return jnp.where(ok[..., None], roots, reference)
+
+
 def _batched(M, D, K):
     """Flat batch ``(n, 2, 2)``: the fast path everywhere, the general one
     only where it is not trusted."""
@@ -231,8 +277,10 @@ def fast_eigenvalues(model, params):
 def general_eigenvalues(model, params):
     """Per-point kernel, the API's second pass: the four eigenvalues by
     :func:`squealjax.kernels.quartic.quartic_roots` with the refinement
-    (what :func:`eigenvalues` takes where :func:`pair_roots` declines)."""
-    return _general(*model.build(params))
+    (what :func:`eigenvalues` takes where :func:`pair_roots` declines), and
+    LAPACK's where its Newton step has not converged
+    (:func:`_general_or_reference`)."""
+    return _general_or_reference(*model.build(params))
 
 
 def fast_least_stable(model, params):
