@@ -185,12 +185,7 @@ def _general_or_reference(M, D, K):
         m2 = r * r + i * i
         rho2 = m2 if rho2 is None else jnp.maximum(rho2, m2)
     ok = rho2 > 0
-    for k in range(4):
-        gap2 = None
-        for j in range(4):
-            if j != k:
-                d2 = (re0[k] - re0[j]) ** 2 + (im0[k] - im0[j]) ** 2
-                gap2 = d2 if gap2 is None else jnp.minimum(gap2, d2)
+    for k, gap2 in enumerate(quartic._gaps2(re0, im0)):  # the gaps _refine stepped within
         s2 = (re[k] - re0[k]) ** 2 + (im[k] - im0[k]) ** 2
         ok = (ok & jnp.isfinite(re[k]) & jnp.isfinite(im[k])
               & (9.0 * s2 * s2 <= TRUSTED_ERROR * TRUSTED_ERROR * rho2 * gap2)

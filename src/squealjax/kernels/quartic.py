@@ -839,15 +839,23 @@ def _refine_root(lam, gap2, M, D, K):
     return new, err
 
 
-def _refine(re, im, M, D, K, one):
-    """:func:`_refine_root` for all four roots: ``(re, im, errs)``."""
-    out_re, out_im, errs = [], [], []
+def _gaps2(re, im):
+    """Each of the four roots' squared distance to its nearest other root."""
+    gaps = []
     for i in range(4):
         gap2 = None
         for j in range(4):
             if j != i:
                 d2 = (re[i] - re[j]) ** 2 + (im[i] - im[j]) ** 2
                 gap2 = d2 if gap2 is None else jnp.minimum(gap2, d2)
+        gaps.append(gap2)
+    return gaps
+
+
+def _refine(re, im, M, D, K, one):
+    """:func:`_refine_root` for all four roots: ``(re, im, errs)``."""
+    out_re, out_im, errs = [], [], []
+    for i, gap2 in enumerate(_gaps2(re, im)):
         (r, m), err = _refine_root((re[i], im[i]), gap2, M, D, K)
         out_re.append(r)
         out_im.append(m)
