@@ -308,6 +308,10 @@ def test_eigenvalues_the_closed_forms_overflow_on_come_from_lapack():
     ref = sj.Options(method="eigenvalues")
     lam = sj.eigenvalues("vonwagner", **point)
     assert np.isfinite(lam).all()
-    np.testing.assert_array_equal(lam, ref.eigenvalues("vonwagner", **point))
+    np.testing.assert_array_equal(lam, ref.eigenvalues("vonwagner", **point))  # routed to LAPACK
+    import references as R  # and right: scipy's geev on the matrices built by hand
+
+    exact = R.eigvals_scipy(R.state_matrix(*R.matrices("vonwagner", {**point, "Phi": 2 * point["Theta"]})))
+    assert R.match_distance(lam, exact) <= 1e-12 * np.abs(exact).max()
     ls, lr = sj.least_stable("vonwagner", **point), ref.least_stable("vonwagner", **point)
     assert np.isfinite(ls.growth_rate) and ls.growth_rate == lr.growth_rate

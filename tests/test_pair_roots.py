@@ -281,11 +281,12 @@ def test_api_takes_lapacks_roots_where_the_general_path_has_not_converged():
     full = mdl.complete({k: jnp.float64(v) for k, v in mdl.resolve(point)[0].items()})
     M, D, K = mdl.build(full)
     assert not bool(PR.pair_roots(M, D, K)[2])  # the general path's point
-    ref = sj.Options(method="eigenvalues").eigenvalues("vonwagner", **point)
+    # the independent reference: scipy's geev on the matrices built by hand (tests/references.py)
+    ref = R.eigvals_scipy(R.state_matrix(*R.matrices("vonwagner", {**point, "Phi": 2 * point["Theta"]})))
     scale = np.abs(ref).max()
     unchecked = np.asarray(PR._general(M, D, K))
-    assert np.abs(np.sort_complex(unchecked) - np.sort_complex(ref)).max() > 1e-10 * scale  # the case is real
+    assert R.match_distance(unchecked, ref) > 1e-10 * scale  # the case is real
     lam = sj.eigenvalues("vonwagner", **point)
-    np.testing.assert_allclose(np.sort_complex(lam), np.sort_complex(ref), rtol=0, atol=1e-13 * scale)
+    assert R.match_distance(lam, ref) <= 1e-13 * scale
     ls = sj.least_stable("vonwagner", **point)
     assert abs(ls.growth_rate - ref.real.max()) <= 1e-13 * scale
