@@ -261,20 +261,11 @@ class Options:
             if declined.size:
                 into = tuple(_flat_view(x, shape) for x in out) if isinstance(out, tuple) else _flat_view(out, shape)
                 # not spread: the general path takes LAPACK's roots where its own have not
-                # converged (pair_roots._general_or_reference)
+                # converged or are not finite (pair_roots._general_or_reference; the closed
+                # forms' coefficients overflow at extreme magnitudes, the balanced state matrix not)
                 batching.evaluate(second, (mdl,), values, shape, self.chunk_size, at=declined,
                                   min_chunk=batching.FALLBACK_MIN_CHUNK, size_growth=batching.CHEAP_SIZE_GROWTH,
                                   into=into)
-                # the closed forms' coefficient products can overflow (or underflow) where the
-                # parameters' magnitudes are extreme, and LAPACK's balanced state matrix does not:
-                # where they give no finite value, the reference does
-                flat = into if isinstance(into, tuple) else (into,)
-                lost = declined[~np.all([np.isfinite(x[declined]).reshape(declined.size, -1).all(axis=1)
-                                         for x in flat], axis=0)]
-                if lost.size:
-                    reference = (pointwise.eigenvalues, pointwise.least_stable)[which]
-                    batching.evaluate(reference, (mdl,), values, shape, self.chunk_size, at=lost,
-                                      min_chunk=batching.REFERENCE_MIN_CHUNK, into=into)
         return out
 
     def is_stable(self, model: str | Model, /, **params) -> np.ndarray:
